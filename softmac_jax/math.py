@@ -320,3 +320,79 @@ def _iso_bwd(fn, res, G):
 
 
 _iso.defvjp(_iso_fwd, _iso_bwd)
+
+
+# ---------------------------------------------------------------------------
+# Polar decomposition (rotation part) for det F > 0
+# ---------------------------------------------------------------------------
+
+
+def _polar_iterations(dtype) -> int:
+    return 8 if jnp.finfo(dtype).bits > 32 else 5
+
+
+def polar_rotation(F: jax.Array, n_iter: int | None = None):
+    """Rotation R of the polar decomposition F = R S of matrices with det F > 0.
+
+    2x2: closed form.  3x3: Newton's iteration X <- (g X + X^-T / g) / 2 with
+    the determinant scaling g = |det X|^(-1/3) (Higham 1986), ``n_iter``
+    iterations (default 5 in float32, 8 in float64), laid out as structure
+    of arrays and materialised once per iteration for XLA:CPU.  Plain
+    differentiable JAX: the gradient is that of the iterations (exact for
+    what is computed, and of the converged R once converged), finite at
+    repeated singular values (F = I).  Only meaningful where det F > 0: the
+    caller checks ``det`` and ``change`` and falls back to :func:`svd`.
+
+    Args:
+      F: (n, d, d), d in {2, 3}.
+    Returns:
+      R (n, d, d); det (n,) = det F; change (n,) the largest entry change of
+      the last iteration (0 for d = 2): the error of R is about change^2.
+    """
+    d = F.shape[-1]
+    n = F.shape[0]
+    dtype = F.dtype
+    if d == 2:
+        a, b, c, e = F[:, 0, 0], F[:, 0, 1], F[:, 1, 0], F[:, 1, 1]
+        cs = jnp.stack([a + e, c - b], axis=-1)
+        cs = safe_normalize(cs, fallback=jnp.asarray([1.0, 0.0], dtype))
+        co, si = cs[:, 0], cs[:, 1]
+        R = jnp.stack([jnp.stack([co, -si], -1), jnp.stack([si, co], -1)], -2)
+        return R, a * e - b * c, jnp.zeros((n,), dtype)
+    if d != 3:
+        raise ValueError(f"polar_rotation: matrices must be 2x2 or 3x3, got {F.shape}")
+    n_iter = _polar_iterations(dtype) if n_iter is None else int(n_iter)
+    Ft = jnp.transpose(F.reshape(n, 9))
+    one = jnp.where(jnp.isnan(Ft[0]), 0.0, 1.0).astype(dtype)
+    X = [Ft[k] for k in range(9)]
+    det0 = None
+    change = jnp.zeros((n,), dtype)
+    tiny = jnp.finfo(dtype).tiny * 1e6
+    for it in range(n_iter):
+        x = [[X[3 * i + j] for j in range(3)] for i in range(3)]
+        cof = [
+            [x[(i + 1) % 3][(j + 1) % 3] * x[(i + 2) % 3][(j + 2) % 3]
+             - x[(i + 1) % 3][(j + 2) % 3] * x[(i + 2) % 3][(j + 1) % 3] for j in range(3)]
+            for i in range(3)
+        ]
+        det = x[0][0] * cof[0][0] + x[0][1] * cof[0][1] + x[0][2] * cof[0][2]
+        ok = det > tiny
+        det_s = jnp.where(ok, det, 1.0)
+        g = jnp.exp(jnp.log(det_s) * (-1.0 / 3.0))
+        ab = _materialize(jnp.stack([0.5 * g, 0.5 / (g * det_s), det]), one[None])
+        if it == 0:
+            det0 = ab[2]
+        ca, cb = ab[0], ab[1]
+        Xn = _materialize(jnp.stack([ca * X[k] + cb * cof[k // 3][k % 3] for k in range(9)]), one[None])
+        if it == n_iter - 1:
+            change = _esum_list([jnp.abs(Xn[k] - X[k]) for k in range(9)], jnp.maximum)
+        X = [Xn[k] for k in range(9)]
+    R = jnp.transpose(jnp.stack(X)).reshape(n, 3, 3)
+    return R, det0, change
+
+
+def _esum_list(xs, op):
+    out = xs[0]
+    for t in xs[1:]:
+        out = op(out, t)
+    return out

@@ -57,7 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from softmac_jax.math import esum as _esum
-from softmac_jax.math import isotropic_map, safe_div, safe_norm
+from softmac_jax.math import isotropic_map, polar_rotation, safe_div, safe_norm
 from softmac_jax.scan import Policy, checkpointed_scan
 from softmac_jax.types import pytree_dataclass, static_field
 
@@ -93,6 +93,13 @@ EMPTY_NODE_MASS_RATIO = {32: 1e-6, 64: 1e-12}
 # Singular values are floored here inside the log-strain return mappings.
 LOG_STRAIN_SIGMA_MIN = 0.05
 LIQUID_J_MIN = 1e-3
+# Fixed-corotated particles use a Newton polar decomposition (much cheaper than
+# the SVD on CPU) while every det F_trial exceeds POLAR_DET_MIN and the last
+# Newton step changed no entry by more than POLAR_CHANGE_TOL (the error of R is
+# about its square); otherwise the whole substep falls back to the signed SVD
+# (inverted or nearly singular elements need its signed singular values).
+POLAR_DET_MIN = 0.05
+POLAR_CHANGE_TOL = {32: 3e-4, 64: 1e-7}
 P2G_MODES = ("window", "scatter", "segment_sum", "fused", "gather")
 # Particles per cell the "gather" P2G can hold (2 per cell per axis at rest);
 # a fuller cell makes that P2G return NaN rather than drop mass silently.
@@ -390,6 +397,32 @@ def _make_spectral_fn(kinds_present: tuple, need_f: bool):
     return fn
 
 
+def _corotated_tau(F: jax.Array, p: dict) -> jax.Array:
+    """Fixed-corotated Kirchhoff stress 2 mu (F - R) F^T + lam (J - 1) J I (n, d, d).
+
+    R from :func:`polar_rotation`; if any particle has det F <= POLAR_DET_MIN
+    or an unconverged R, every particle takes the signed-SVD path instead
+    (``lax.cond``: only one branch runs; under ``vmap`` both do).
+    """
+    d = F.shape[-1]
+    eye = jnp.eye(d, dtype=F.dtype)
+    mu, lam = p["mu"], p["lam"]
+    R, J, change = polar_rotation(F)
+    tol = POLAR_CHANGE_TOL[32 if jnp.finfo(F.dtype).bits <= 32 else 64]
+    ok = jnp.all(J > POLAR_DET_MIN) & jnp.all(change <= tol)
+
+    def fast():
+        FRt = _esum((F - R)[:, :, None, :] * F[:, None, :, :], axis=-1)
+        return (2.0 * mu)[:, None, None] * FRt + (lam * (J - 1.0) * J)[:, None, None] * eye
+
+    def slow():
+        fn = _make_spectral_fn((Material.ELASTIC,), False)
+        P = isotropic_map(fn, F, p)[:, 0]
+        return _esum(P[:, :, None, :] * F[:, None, :, :], axis=-1)
+
+    return jax.lax.cond(ok, fast, slow)
+
+
 def constitutive(model: Model, F: jax.Array, C: jax.Array):
     """Trial deformation, return mapping and Kirchhoff stress.
 
@@ -410,7 +443,11 @@ def constitutive(model: Model, F: jax.Array, C: jax.Array):
     svd_kinds = tuple(k for k in _SVD_KINDS if k in kinds)
     F_out, tau_out = [], []
     conds = []
-    if svd_kinds:
+    if svd_kinds == (Material.ELASTIC,):
+        F_out.append(F_trial)
+        tau_out.append(_corotated_tau(F_trial, p))
+        conds.append(p["kind"] == int(Material.ELASTIC))
+    elif svd_kinds:
         need_f = any(k != Material.ELASTIC for k in svd_kinds)
         fn = _make_spectral_fn(svd_kinds, need_f)
         Y = isotropic_map(fn, F_trial, p)
@@ -602,30 +639,38 @@ def grid_momentum_to_velocity(model: Model, grid: jax.Array):
 
 
 def apply_walls(model: Model, v: jax.Array) -> jax.Array:
-    """Domain boundary conditions on grid velocities (n_nodes, d)."""
-    ij = node_index(model)
+    """Domain boundary conditions on grid velocities (n_nodes, d).
+
+    Written on the (n_0, ..., n_{d-1}, d) grid with per-axis iotas and static
+    component masks (no integer node-index arithmetic, no scatter), so that
+    XLA fuses all faces into one elementwise pass.
+    """
+    d = model.dim
+    shape = tuple(model.n_grid)
+    vs = v.reshape(shape + (d,))
     b = model.bound
-    for k in range(model.dim):
+    for k in range(d):
+        ik = jax.lax.broadcasted_iota(jnp.int32, shape + (1,), k)
+        keep = jnp.asarray(1.0 - np.eye(d)[k], v.dtype)  # zero the normal component
         for side in (0, 1):
             kind = Wall(model.walls[2 * k + side])
+            vn = vs[..., k : k + 1]
             if side == 0:
-                band = ij[:, k] < b
-                out = v[:, k] < 0
+                band = ik < b
+                out = vn < 0
             else:
-                band = ij[:, k] >= model.n_grid[k] - b
-                out = v[:, k] > 0
+                band = ik >= model.n_grid[k] - b
+                out = vn > 0
             if kind == Wall.STICKY:
-                v = jnp.where(band[:, None], 0.0, v)
+                vs = jnp.where(band, 0.0, vs)
                 continue
-            hit = band & out
-            vn = v[:, k]
-            vt = v.at[:, k].set(0.0)
+            vt = vs * keep
             if kind == Wall.FRICTION:
-                vt_norm = safe_norm(vt)
+                vt_norm = safe_norm(vt, keepdims=True)
                 scale = jnp.maximum(0.0, 1.0 - model.wall_friction * jnp.abs(vn) * safe_div(1.0, vt_norm))
-                vt = vt * scale[:, None]
-            v = jnp.where(hit[:, None], vt, v)
-    return v
+                vt = vt * scale
+            vs = jnp.where(band & out, vt, vs)
+    return vs.reshape(v.shape)
 
 
 def grid_velocity(model: Model, grid: jax.Array) -> jax.Array:

@@ -249,3 +249,69 @@ def test_safe_helpers_finite_at_zero():
     g = jax.grad(lambda b: smath.safe_div(1.0, b))(0.0)
     assert g == 0.0
     np.testing.assert_allclose(smath.safe_norm(jnp.asarray([3.0, 4.0])), 5.0)
+
+
+# ---------------------------------------------------------------------------
+# polar_rotation (the fixed-corotated fast path of mpm.constitutive)
+# ---------------------------------------------------------------------------
+# R vs U V^T of numpy's SVD on det > 0 cases (incl. F = I, two equal singular
+# values), relative to |R| = 1: measured ~1e-15 / ~2e-7; converged flag
+# ("change" of the last Newton step) below mpm's tolerance on every case.
+POLAR_ATOL = {np.float64: 1e-13, np.float32: 2e-6}
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("dim", DIMS)
+def test_polar_rotation_matches_svd(dim, dtype):
+    from softmac_jax.mpm import POLAR_CHANGE_TOL
+
+    F64 = _positive_cases(dim)
+    R, det, change = jax.jit(smath.polar_rotation)(jnp.asarray(F64, dtype))
+    U, _, Vt = np.linalg.svd(F64)
+    ref = U @ Vt
+    assert R.dtype == dtype
+    assert np.abs(np.asarray(R, np.float64) - ref).max() <= POLAR_ATOL[dtype]
+    np.testing.assert_allclose(np.asarray(det), np.linalg.det(F64), rtol=1e-5 if dtype == np.float32 else 1e-12)
+    assert np.asarray(change).max() <= POLAR_CHANGE_TOL[32 if dtype == np.float32 else 64]
+
+
+@pytest.mark.parametrize("dim", DIMS)
+def test_polar_rotation_gradient_vs_fd(dim):
+    rng = np.random.default_rng(11)
+    F = jnp.asarray(_positive_cases(dim, seed=3))
+    W = jnp.asarray(rng.normal(size=F.shape))
+    loss = jax.jit(lambda F: jnp.sum(W * smath.polar_rotation(F)[0]))
+    g = jax.jit(jax.grad(lambda F: jnp.sum(W * smath.polar_rotation(F)[0])))(F)
+    assert np.all(np.isfinite(np.asarray(g)))
+    for _ in range(3):
+        dF = jnp.asarray(rng.normal(size=F.shape))
+        fd = _fd_directional(loss, F, dF)
+        ad = jnp.sum(g * dF)
+        assert abs(ad - fd) <= FD_RTOL * max(abs(fd), 1.0), (float(ad), float(fd))
+
+
+@pytest.mark.parametrize("dim", DIMS)
+def test_corotated_polar_path_equals_svd_path(dim):
+    """mpm's fixed-corotated stress: the polar branch and the SVD fallback
+    (taken when some det F <= POLAR_DET_MIN) agree to round-off, value and gradient."""
+    from softmac_jax import mpm
+
+    F = jnp.asarray(_positive_cases(dim))
+    n = len(F)
+    p = dict(mu=jnp.full((n,), 3.0), lam=jnp.full((n,), 5.0), kind=jnp.zeros((n,), jnp.int32))
+    F_bad = F.at[0].set(jnp.diag(jnp.asarray([1.0] * (dim - 1) + [-0.5])))  # forces the fallback
+    W = jnp.asarray(np.random.default_rng(2).normal(size=F.shape))
+
+    def loss(F):
+        return jnp.sum(W * mpm._corotated_tau(F, p))
+
+    for Fx in (F, F_bad):
+        tau = mpm._corotated_tau(Fx, p)
+        fn = mpm._make_spectral_fn((mpm.Material.ELASTIC,), False)
+        P = isotropic_map(fn, Fx, p)[:, 0]
+        ref = jnp.einsum("nij,nkj->nik", P, Fx)
+        np.testing.assert_allclose(np.asarray(tau), np.asarray(ref), atol=1e-11)
+    g_fast = jax.grad(loss)(F)
+    g_ref = jax.grad(lambda F: jnp.sum(W * jnp.einsum(
+        "nij,nkj->nik", isotropic_map(mpm._make_spectral_fn((mpm.Material.ELASTIC,), False), F, p)[:, 0], F)))(F)
+    np.testing.assert_allclose(np.asarray(g_fast), np.asarray(g_ref), atol=1e-9)
