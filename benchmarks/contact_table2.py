@@ -13,7 +13,7 @@ flips: 50 at 2 m/s), for 1,100 frames.  Container friction mu = 0.
 
 Models: grid; particle with stiffness per unit mass k (f = -k m_p (d - d_hat) n,
 acceleration k (d_hat - d), particle mass 6.78e-3 kg) at two values in the
-paper's 400 : 600 ratio playing its k = 400 / 600 roles (default 2e5 / 3e5
+paper's 400 : 600 ratio playing its k = 400 / 600 roles (default 4e5 / 6e5
 [1/s^2]; ``--k``); forecast (one normalised descent step, default alpha,
 with diagnostics on in the per-run timings, off in the A/B timing).
 
@@ -135,7 +135,7 @@ def main():
     ap.add_argument("--sweep-frames", type=int, default=None, help="frames at the other speeds (default --frames)")
     ap.add_argument("--speeds", type=float, nargs="+", default=[0.5, 1.0, 2.0])
     ap.add_argument("--claim-speed", type=float, default=2.0)
-    ap.add_argument("--k", type=float, nargs=2, default=[2e5, 3e5], metavar=("K_LOW", "K_HIGH"),
+    ap.add_argument("--k", type=float, nargs=2, default=[4e5, 6e5], metavar=("K_LOW", "K_HIGH"),
                     help="particle-model stiffnesses per unit mass [1/s^2]")
     ap.add_argument("--timing-frames", type=int, default=100)
     ap.add_argument("--repeat", type=int, default=3)
