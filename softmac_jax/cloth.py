@@ -545,6 +545,154 @@ def total_energy(model: ClothModel, state: ClothState) -> jax.Array:
     return kin + elastic_energy(model, state.x) + ground_energy(model, state.x) + pot
 
 
+# -------------------------------------------------------------- assembled Hessian
+#
+# The Newton and adjoint linear systems use the Hessian of g assembled per element:
+# each triangle's 9×9 and each hinge's 12×12 block of ∂²E, exact (forward-mode
+# derivatives of the closed-form element gradients along the element's own 6 / 9 edge
+# coordinates, not a Gauss–Newton or PSD-projected approximation), computed once per
+# Newton iteration.  Blocks are stored structure-of-arrays, elements on the last axis,
+# and every small contraction is written as an unrolled sum: on XLA:CPU a reduction
+# over a short axis costs ~10× more than the same multiply-adds fused into one
+# elementwise loop.  A product H d is then two gathers of d, two fused multiply-add
+# loops and the per-vertex gather-sum of :func:`_incidence`.  The 3×3 diagonal blocks
+# give a block-Jacobi preconditioner.
+
+
+class ElementHessian(NamedTuple):
+    """Hessian of the incremental potential g at some x, per element.
+
+    Attributes:
+      mem:    (9, 9, n_faces) membrane blocks ∂²E/∂x_col ∂x_row, rows and columns
+              ordered (corner, component) [N/m].
+      bend:   (12, 12, n_hinges) bending blocks, likewise (zero-size without hinges)
+              [N/m].
+      diag:   (n_vertices, 1) inertia + damping term m (1/h² + c/h) [N/m].
+      ground: (n_vertices, 1) active ground-penalty stiffness κ m (times n nᵀ) [N/m].
+    """
+
+    mem: jax.Array
+    bend: jax.Array
+    diag: jax.Array
+    ground: jax.Array
+
+
+def _local_jacobian(grad_fn, z):
+    """(n_z, n_out, E) ∂(flattened grad_fn outputs)/∂z_j from one jvp per local
+    coordinate; z is a tuple of component triples of (E,) arrays."""
+    flat = [c for v in z for c in v]
+    n_z = len(flat)
+    eye = jnp.eye(n_z, dtype=flat[0].dtype)
+
+    def jvp(t):
+        ts = [t[j] * jnp.ones_like(flat[j]) for j in range(n_z)]
+        tz = tuple(tuple(ts[3 * i: 3 * i + 3]) for i in range(len(z)))
+        out = jax.jvp(grad_fn, (z,), (tz,))[1]
+        return jnp.stack([c for v in out for c in v])
+
+    return jax.vmap(jvp)(eye)
+
+
+def element_hessian(model: ClothModel, x: jax.Array) -> ElementHessian:
+    """Per-element Hessian of g at x (the elastic part ∂²E/∂x², exact)."""
+    mdl = model
+    (d1, d2), bend = _edges(mdl, x)
+    g_mem = lambda z: _membrane_gradient(*z, mdl.tri_dm_inv, mdl.tri_area,  # noqa: E731
+                                         mdl.k_stretch)
+    jz = _local_jacobian(g_mem, (d1, d2))  # (6, 9, F); d1 = x1 − x0, d2 = x2 − x0
+    mem = jnp.concatenate([-(jz[:3] + jz[3:]), jz[:3], jz[3:]])
+    if bend is not None:
+        g_bend = lambda z: _bending_gradient(*z, mdl.hinge_angle,  # noqa: E731
+                                             mdl.hinge_weight, mdl.k_bend)
+        jz = _local_jacobian(g_bend, bend)  # (9, 12, H); e = x1 − x0, a = x2 − x0, b = x3 − x1
+        je, ja, jb = jz[:3], jz[3:6], jz[6:]
+        bend_h = jnp.concatenate([-(je + ja), je - jb, ja, jb])
+    else:
+        bend_h = jnp.zeros((12, 12, 0), x.dtype)
+    m = mdl.mass[:, None]
+    h = mdl.dt
+    diag = m * (1.0 / (h * h) + mdl.damping / h)
+    if mdl.ground:
+        n = jnp.asarray(mdl.ground_normal, x.dtype)
+        ground = jnp.where(x @ n < mdl.ground_height, mdl.ground_stiffness * mdl.mass,
+                           0.0)[:, None]
+    else:
+        ground = jnp.zeros_like(diag)
+    return ElementHessian(mem=mem, bend=bend_h, diag=diag, ground=ground)
+
+
+def _assemble(model: ClothModel, y_mem, y_bend):
+    """Per-vertex sums of per-corner values: y_mem (3, n_faces, ...) and y_bend
+    (4, n_hinges, ...) -> (n_vertices, ...), a gather-sum over :func:`_incidence`."""
+    tail = y_mem.shape[2:]
+    slots = [y_mem.reshape((-1,) + tail)]
+    if y_bend is not None:
+        slots.append(y_bend.reshape((-1,) + tail))
+    slots.append(jnp.zeros((1,) + tail, y_mem.dtype))
+    slots = jnp.concatenate(slots)
+    table = _incidence(model.faces_t, model.hinges_t, model.n_vertices)
+    return sum(_take(slots, table[:, k]) for k in range(table.shape[1]))
+
+
+def _per_element(d, idx_t):
+    """(3·n_corners, E) coordinates of d (n, 3) at the corners idx_t (n_corners, E)."""
+    return _take(d, idx_t).transpose(0, 2, 1).reshape(-1, idx_t.shape[1])
+
+
+def _rows_to_corners(y, n_corners):
+    """(3·n_corners, E) -> (n_corners, E, 3)."""
+    return y.reshape(n_corners, 3, -1).transpose(0, 2, 1)
+
+
+def hessian_matvec(model: ClothModel, hess: ElementHessian, d: jax.Array) -> jax.Array:
+    """(n_vertices, 3) H d for the Hessian of g (all rows, no prescribed-row masking)."""
+    df = _per_element(d, np.ascontiguousarray(model.faces.T))
+    y_mem = _rows_to_corners(sum(hess.mem[j] * df[j] for j in range(9)), 3)
+    y_bend = None
+    if hess.bend.shape[-1]:
+        dh = _per_element(d, np.ascontiguousarray(model.hinges.T))
+        y_bend = _rows_to_corners(sum(hess.bend[j] * dh[j] for j in range(12)), 4)
+    out = _assemble(model, y_mem, y_bend) + hess.diag * d
+    if model.ground:
+        n = jnp.asarray(model.ground_normal, d.dtype)
+        out = out + hess.ground * (d @ n)[:, None] * n
+    return out
+
+
+def _diagonal_blocks(model: ClothModel, hess: ElementHessian) -> jax.Array:
+    """(n_vertices, 3, 3) diagonal 3×3 blocks of the Hessian of g."""
+    def corner_blocks(hm, n_c):  # (3n_c, 3n_c, E) -> (n_c, E, 3, 3)
+        hm = hm.reshape(n_c, 3, n_c, 3, -1)
+        return jnp.stack([hm[c, :, c] for c in range(n_c)]).transpose(0, 3, 1, 2)
+
+    y_bend = corner_blocks(hess.bend, 4) if hess.bend.shape[-1] else None
+    blocks = _assemble(model, corner_blocks(hess.mem, 3), y_bend)
+    blocks = blocks + hess.diag[:, :, None] * jnp.eye(3, dtype=blocks.dtype)
+    if model.ground:
+        n = jnp.asarray(model.ground_normal, blocks.dtype)
+        blocks = blocks + hess.ground[:, :, None] * jnp.outer(n, n)
+    return blocks
+
+
+def _block_jacobi(model: ClothModel, hess: ElementHessian) -> jax.Array:
+    """(n_vertices, 3, 3) inverse diagonal blocks (0 on prescribed rows); a block that
+    is not positive definite (compressed co-rotational element) falls back to the
+    inverse of its diagonal's magnitude, so the preconditioner stays SPD."""
+    a = _diagonal_blocks(model, hess)
+    a00, a01, a02 = a[:, 0, 0], a[:, 0, 1], a[:, 0, 2]
+    a11, a12, a22 = a[:, 1, 1], a[:, 1, 2], a[:, 2, 2]
+    c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
+    c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    spd = (a00 > 0) & (c22 > 0) & (det > 0)
+    inv = jnp.stack([c00, c01, c02, c01, c11, c12, c02, c12, c22], -1).reshape(-1, 3, 3)
+    inv = inv / jnp.where(spd, det, 1.0)[:, None, None]
+    dg = jnp.abs(jnp.stack([a00, a11, a22], -1))
+    fallback = jnp.eye(3, dtype=a.dtype) / jnp.maximum(dg, jnp.finfo(a.dtype).tiny)[:, None]
+    inv = jnp.where(spd[:, None, None], inv, fallback)
+    return _free_mask(model, a.dtype)[:, :, None] * inv
+
+
 # ---------------------------------------------------------------- implicit solve
 
 
@@ -579,22 +727,13 @@ def _residual(x: jax.Array, p: _Inputs) -> jax.Array:
     return free * _grad_objective(x, p) + (1 - free) * (x - p.x_presc)
 
 
-def _hvp_at(x, p):
-    """Linearised d -> H(x) d (primal work done once)."""
-    return jax.linearize(lambda y: _grad_objective(y, p), x)[1]
-
-
-def _jacobi(x, p):
-    """(n, 1) inverse diagonal estimate of the Hessian on free rows (0 on prescribed)."""
-    mdl = p.model
-    m = mdl.mass
-    h = mdl.dt
-    diag = (m * (1.0 / (h * h) + mdl.damping / h) + mdl.k_stretch * mdl.pc_membrane
-            + mdl.k_bend * mdl.pc_bend)
-    if mdl.ground:
-        n = jnp.asarray(mdl.ground_normal, x.dtype)
-        diag = diag + jnp.where(x @ n < mdl.ground_height, mdl.ground_stiffness * m, 0.0)
-    return _free_mask(mdl, x.dtype) / diag[:, None]
+def _linear_system(x, p):
+    """(matvec d -> H(x) d on all rows, block-Jacobi preconditioner r -> P r masked to
+    the free rows) at x, from the element Hessians (computed once here)."""
+    hess = element_hessian(p.model, x)
+    pc = _block_jacobi(p.model, hess)
+    return (lambda d: hessian_matvec(p.model, hess, d),
+            lambda r: jnp.sum(pc * r[:, None, :], -1))
 
 
 def _accel_rms(r, p):
@@ -618,12 +757,13 @@ def _loop(cond, body, init, max_iter: int, differentiable: bool):
     return jax.lax.while_loop(cond_w, lambda c: (body(c[0]), c[1] + 1), (init, 0))[0]
 
 
-def _pcg(matvec, b, pinv, n_iter, rtol, differentiable):
-    """Preconditioned CG for A y = b, A SPD on the free rows; stops on negative
-    curvature (keeping the last iterate) or when |r| <= rtol |b|."""
+def _pcg(matvec, b, precond, n_iter, rtol, differentiable):
+    """Preconditioned CG for A y = b, A SPD on the free rows, ``precond`` an SPD
+    approximation of A⁻¹ (zero on prescribed rows); stops on negative curvature
+    (keeping the last iterate) or when |r| <= rtol |b|."""
     dot = lambda u, w: jnp.sum(u * w)  # noqa: E731
     thresh = rtol * rtol * dot(b, b)
-    z = pinv * b
+    z = precond(b)
     init = (jnp.zeros_like(b), b, z, dot(b, z), jnp.array(False), jnp.int32(0))
 
     def cond(c):
@@ -637,7 +777,7 @@ def _pcg(matvec, b, pinv, n_iter, rtol, differentiable):
         alpha = jnp.where(ok, safe_div(rz, pap), 0.0)
         y = y + alpha * pdir
         r = r - alpha * ap
-        z = pinv * r
+        z = precond(r)
         rz_new = dot(r, z)
         beta = safe_div(rz_new, rz)
         return y, r, z + beta * pdir, rz_new, ~ok, it + 1
@@ -659,12 +799,13 @@ def _newton(p: _Inputs, x0: jax.Array, differentiable: bool):
 
     def body(c):
         x, k, kcg, _, _ = c
-        r, hvp = jax.linearize(lambda y: free * _grad_objective(y, p), x)
+        r = free * _grad_objective(x, p)
         res = _accel_rms(r, p)
         done = (res <= cfg.tol) | (k >= cfg.n_newton)
 
         def newton_step(x):
-            return _pcg(lambda d: hvp(free * d), -r, _jacobi(x, p), cfg.n_cg,
+            hvp, precond = _linear_system(x, p)
+            return _pcg(lambda d: free * hvp(free * d), -r, precond, cfg.n_cg,
                         cfg.cg_rtol, differentiable)
 
         dx, it = jax.lax.cond(done, lambda x: (jnp.zeros_like(x), jnp.int32(0)),
@@ -691,8 +832,8 @@ def _solve_implicit_bwd(res, cts):
     ct = cts[0]
     cfg = p.model.solver
     free = _free_mask(p.model, x.dtype)
-    hvp = _hvp_at(x, p)
-    lam_f = _pcg(lambda d: free * hvp(free * d), free * ct, _jacobi(x, p),
+    hvp, precond = _linear_system(x, p)
+    lam_f = _pcg(lambda d: free * hvp(free * d), free * ct, precond,
                  cfg.n_cg_adjoint, cfg.adjoint_rtol, differentiable=False)[0]
     lam = lam_f + (1 - free) * (ct - hvp(lam_f))
     p_bar = jax.vjp(lambda q: _residual(x, q), p)[1](-lam)[0]
