@@ -96,6 +96,7 @@ class SolverConfig:
     adjoint: str = "implicit"
     n_cg_adjoint: int = 100
     adjoint_rtol: float = 1e-4
+    gauss_newton_bending: bool = True
 
 
 @pytree_dataclass
@@ -480,14 +481,18 @@ def _membrane_gradient(d1, d2, dm_inv, area, k):
     return g0, g1, g2
 
 
-def _bending_gradient(e, a, b, rest_angle, weight, k):
-    """Closed-form ∂E_b/∂(x0, x1, x2, x3) (Bridson et al. 2003 dihedral gradient)."""
+def _bending_gradient(e, a, b, rest_angle, weight, k, angle_scale=None):
+    """Closed-form ∂E_b/∂(x0, x1, x2, x3) (Bridson et al. 2003 dihedral gradient), or
+    ``angle_scale · ∂θ/∂(x0, x1, x2, x3)`` if ``angle_scale`` (n_hinges,) is given."""
     na, nb = _cross(e, a), _cross(b, e)
     le = _safe_sqrt(_dot(e, e))
-    theta = jnp.arctan2(_dot(_cross(na, nb), e) / le, _dot(na, nb))
-    dth = theta - rest_angle
-    dth = dth - 2 * jnp.pi * jnp.round(dth / (2 * jnp.pi))
-    coef = k * weight * dth
+    if angle_scale is None:
+        theta = jnp.arctan2(_dot(_cross(na, nb), e) / le, _dot(na, nb))
+        dth = theta - rest_angle
+        dth = dth - 2 * jnp.pi * jnp.round(dth / (2 * jnp.pi))
+        coef = k * weight * dth
+    else:
+        coef = angle_scale
     ua = tuple(-coef * u / _dot(na, na) for u in na)
     ub = tuple(-coef * u / _dot(nb, nb) for u in nb)
     ea, eb = _dot(_sub(a, e), e) / le, _dot(b, e) / le  # (x2 − x1)·ê, (x3 − x1)·ê
@@ -503,14 +508,13 @@ def elastic_gradient(model: ClothModel, x: jax.Array) -> jax.Array:
     """(n_vertices, 3) ∂E/∂x of the elastic energy [N], assembled without scatters."""
     (d1, d2), bend = _edges(model, x)
     vec = lambda c: jnp.stack(c, -1)  # noqa: E731
-    slots = [vec(g) for g in _membrane_gradient(d1, d2, model.tri_dm_inv, model.tri_area,
-                                                model.k_stretch)]
+    g_mem = jnp.stack([vec(g) for g in _membrane_gradient(
+        d1, d2, model.tri_dm_inv, model.tri_area, model.k_stretch)])
+    g_bend = None
     if bend is not None:
-        slots += [vec(g) for g in _bending_gradient(*bend, model.hinge_angle,
-                                                    model.hinge_weight, model.k_bend)]
-    slots.append(jnp.zeros((1, 3), x.dtype))
-    table = _incidence(model.faces_t, model.hinges_t, model.n_vertices)
-    return jnp.sum(_take(jnp.concatenate(slots), table), axis=1)
+        g_bend = jnp.stack([vec(g) for g in _bending_gradient(
+            *bend, model.hinge_angle, model.hinge_weight, model.k_bend)])
+    return _assemble(model, g_mem, g_bend)
 
 
 def elastic_forces(model: ClothModel, x: jax.Array) -> jax.Array:
@@ -555,8 +559,8 @@ def total_energy(model: ClothModel, state: ClothState) -> jax.Array:
 # and every small contraction is written as an unrolled sum: on XLA:CPU a reduction
 # over a short axis costs ~10× more than the same multiply-adds fused into one
 # elementwise loop.  A product H d is then two gathers of d, two fused multiply-add
-# loops and the per-vertex gather-sum of :func:`_incidence`.  The 3×3 diagonal blocks
-# give a block-Jacobi preconditioner.
+# loops and the per-vertex gather-sum of :func:`_incidence`.  The diagonal gives the
+# Jacobi preconditioner.
 
 
 class ElementHessian(NamedTuple):
@@ -593,15 +597,23 @@ def _local_jacobian(grad_fn, z):
     return jax.vmap(jvp)(eye)
 
 
-def element_hessian(model: ClothModel, x: jax.Array) -> ElementHessian:
-    """Per-element Hessian of g at x (the elastic part ∂²E/∂x², exact)."""
+def element_hessian(model: ClothModel, x: jax.Array, exact_bending: bool = True
+                    ) -> ElementHessian:
+    """Per-element Hessian of g at x.  The membrane part is exact; the bending part is
+    exact, or with ``exact_bending=False`` its Gauss–Newton term k w ∇θ ∇θᵀ only
+    (positive semi-definite, rank one per hinge, stored as the (12, n_hinges) factor
+    sqrt(k w) ∇θ)."""
     mdl = model
     (d1, d2), bend = _edges(mdl, x)
     g_mem = lambda z: _membrane_gradient(*z, mdl.tri_dm_inv, mdl.tri_area,  # noqa: E731
                                          mdl.k_stretch)
     jz = _local_jacobian(g_mem, (d1, d2))  # (6, 9, F); d1 = x1 − x0, d2 = x2 − x0
     mem = jnp.concatenate([-(jz[:3] + jz[3:]), jz[:3], jz[3:]])
-    if bend is not None:
+    if bend is not None and not exact_bending:
+        u = _bending_gradient(*bend, mdl.hinge_angle, mdl.hinge_weight, mdl.k_bend,
+                              angle_scale=jnp.sqrt(mdl.k_bend * mdl.hinge_weight))
+        bend_h = jnp.stack([c for v in u for c in v])  # (12, H)
+    elif bend is not None:
         g_bend = lambda z: _bending_gradient(*z, mdl.hinge_angle,  # noqa: E731
                                              mdl.hinge_weight, mdl.k_bend)
         jz = _local_jacobian(g_bend, bend)  # (9, 12, H); e = x1 − x0, a = x2 − x0, b = x3 − x1
@@ -631,7 +643,8 @@ def _assemble(model: ClothModel, y_mem, y_bend):
     slots.append(jnp.zeros((1,) + tail, y_mem.dtype))
     slots = jnp.concatenate(slots)
     table = _incidence(model.faces_t, model.hinges_t, model.n_vertices)
-    return sum(_take(slots, table[:, k]) for k in range(table.shape[1]))
+    per_vertex = _take(slots, np.ascontiguousarray(table.T))  # (max_valence, n, ...)
+    return sum(per_vertex[k] for k in range(table.shape[1]))
 
 
 def _per_element(d, idx_t):
@@ -651,7 +664,11 @@ def hessian_matvec(model: ClothModel, hess: ElementHessian, d: jax.Array) -> jax
     y_bend = None
     if hess.bend.shape[-1]:
         dh = _per_element(d, np.ascontiguousarray(model.hinges.T))
-        y_bend = _rows_to_corners(sum(hess.bend[j] * dh[j] for j in range(12)), 4)
+        if hess.bend.ndim == 2:  # Gauss–Newton factor
+            y_bend = _rows_to_corners(hess.bend * sum(hess.bend[j] * dh[j]
+                                                      for j in range(12)), 4)
+        else:
+            y_bend = _rows_to_corners(sum(hess.bend[j] * dh[j] for j in range(12)), 4)
     out = _assemble(model, y_mem, y_bend) + hess.diag * d
     if model.ground:
         n = jnp.asarray(model.ground_normal, d.dtype)
@@ -659,39 +676,23 @@ def hessian_matvec(model: ClothModel, hess: ElementHessian, d: jax.Array) -> jax
     return out
 
 
-def _diagonal_blocks(model: ClothModel, hess: ElementHessian) -> jax.Array:
-    """(n_vertices, 3, 3) diagonal 3×3 blocks of the Hessian of g."""
-    def corner_blocks(hm, n_c):  # (3n_c, 3n_c, E) -> (n_c, E, 3, 3)
-        hm = hm.reshape(n_c, 3, n_c, 3, -1)
-        return jnp.stack([hm[c, :, c] for c in range(n_c)]).transpose(0, 3, 1, 2)
+def _jacobi(model: ClothModel, hess: ElementHessian) -> jax.Array:
+    """(n_vertices, 3) inverse magnitudes of the Hessian's diagonal, 0 on prescribed
+    rows: the Jacobi preconditioner.  (A 3×3 block-Jacobi preconditioner took more CG
+    iterations on the towel and more Newton iterations on the tortilla.)"""
+    def corner_diag(hm, n_c):  # -> (n_c, E, 3)
+        if hm.ndim == 2:  # Gauss–Newton factor u: diagonal u²
+            return _rows_to_corners(hm * hm, n_c)
+        idx = np.arange(3 * n_c)
+        return _rows_to_corners(hm[idx, idx], n_c)
 
-    y_bend = corner_blocks(hess.bend, 4) if hess.bend.shape[-1] else None
-    blocks = _assemble(model, corner_blocks(hess.mem, 3), y_bend)
-    blocks = blocks + hess.diag[:, :, None] * jnp.eye(3, dtype=blocks.dtype)
+    y_bend = corner_diag(hess.bend, 4) if hess.bend.shape[-1] else None
+    diag = _assemble(model, corner_diag(hess.mem, 3), y_bend) + hess.diag
     if model.ground:
-        n = jnp.asarray(model.ground_normal, blocks.dtype)
-        blocks = blocks + hess.ground[:, :, None] * jnp.outer(n, n)
-    return blocks
-
-
-def _block_jacobi(model: ClothModel, hess: ElementHessian) -> jax.Array:
-    """(n_vertices, 3, 3) inverse diagonal blocks (0 on prescribed rows); a block that
-    is not positive definite (compressed co-rotational element) falls back to the
-    inverse of its diagonal's magnitude, so the preconditioner stays SPD."""
-    a = _diagonal_blocks(model, hess)
-    a00, a01, a02 = a[:, 0, 0], a[:, 0, 1], a[:, 0, 2]
-    a11, a12, a22 = a[:, 1, 1], a[:, 1, 2], a[:, 2, 2]
-    c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
-    c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    spd = (a00 > 0) & (c22 > 0) & (det > 0)
-    inv = jnp.stack([c00, c01, c02, c01, c11, c12, c02, c12, c22], -1).reshape(-1, 3, 3)
-    inv = inv / jnp.where(spd, det, 1.0)[:, None, None]
-    dg = jnp.abs(jnp.stack([a00, a11, a22], -1))
-    fallback = jnp.eye(3, dtype=a.dtype) / jnp.maximum(dg, jnp.finfo(a.dtype).tiny)[:, None]
-    inv = jnp.where(spd[:, None, None], inv, fallback)
-    return _free_mask(model, a.dtype)[:, :, None] * inv
-
+        n = jnp.asarray(model.ground_normal, diag.dtype)
+        diag = diag + hess.ground * n * n
+    tiny = jnp.finfo(diag.dtype).tiny
+    return _free_mask(model, diag.dtype) / jnp.maximum(jnp.abs(diag), tiny)
 
 # ---------------------------------------------------------------- implicit solve
 
@@ -727,13 +728,12 @@ def _residual(x: jax.Array, p: _Inputs) -> jax.Array:
     return free * _grad_objective(x, p) + (1 - free) * (x - p.x_presc)
 
 
-def _linear_system(x, p):
-    """(matvec d -> H(x) d on all rows, block-Jacobi preconditioner r -> P r masked to
-    the free rows) at x, from the element Hessians (computed once here)."""
-    hess = element_hessian(p.model, x)
-    pc = _block_jacobi(p.model, hess)
-    return (lambda d: hessian_matvec(p.model, hess, d),
-            lambda r: jnp.sum(pc * r[:, None, :], -1))
+def _linear_system(x, p, exact_bending=True):
+    """(matvec d -> H(x) d on all rows, Jacobi preconditioner r -> P r masked to the
+    free rows) at x, from the element Hessians (computed once here)."""
+    hess = element_hessian(p.model, x, exact_bending)
+    pinv = _jacobi(p.model, hess)
+    return lambda d: hessian_matvec(p.model, hess, d), lambda r: pinv * r
 
 
 def _accel_rms(r, p):
@@ -760,17 +760,19 @@ def _loop(cond, body, init, max_iter: int, differentiable: bool):
 def _pcg(matvec, b, precond, n_iter, rtol, differentiable):
     """Preconditioned CG for A y = b, A SPD on the free rows, ``precond`` an SPD
     approximation of A⁻¹ (zero on prescribed rows); stops on negative curvature
-    (keeping the last iterate) or when |r| <= rtol |b|."""
-    dot = lambda u, w: jnp.sum(u * w)  # noqa: E731
-    thresh = rtol * rtol * dot(b, b)
+    (keeping the last iterate) or when |r| <= rtol |b|.  b and the range of
+    ``precond`` lie in the free rows, hence so does every search direction: ``matvec``
+    need only be right on such vectors.  Returns (y, iterations)."""
+    dot = lambda u, w: jnp.dot(u.reshape(-1), w.reshape(-1))  # noqa: E731
+    bb = dot(b, b)
     z = precond(b)
-    init = (jnp.zeros_like(b), b, z, dot(b, z), jnp.array(False), jnp.int32(0))
+    init = (jnp.zeros_like(b), b, z, dot(b, z), bb, jnp.array(False), jnp.int32(0))
 
     def cond(c):
-        return (~c[4]) & (dot(c[1], c[1]) > thresh)
+        return (~c[5]) & (c[4] > rtol * rtol * bb)
 
     def body(c):
-        y, r, pdir, rz, _, it = c
+        y, r, pdir, rz, _, _, it = c
         ap = matvec(pdir)
         pap = dot(pdir, ap)
         ok = pap > 0
@@ -780,10 +782,10 @@ def _pcg(matvec, b, precond, n_iter, rtol, differentiable):
         z = precond(r)
         rz_new = dot(r, z)
         beta = safe_div(rz_new, rz)
-        return y, r, z + beta * pdir, rz_new, ~ok, it + 1
+        return y, r, z + beta * pdir, rz_new, dot(r, r), ~ok, it + 1
 
     out = _loop(cond, body, init, n_iter, differentiable)
-    return out[0], out[5]
+    return out[0], out[6]
 
 
 def _newton(p: _Inputs, x0: jax.Array, differentiable: bool):
@@ -804,8 +806,8 @@ def _newton(p: _Inputs, x0: jax.Array, differentiable: bool):
         done = (res <= cfg.tol) | (k >= cfg.n_newton)
 
         def newton_step(x):
-            hvp, precond = _linear_system(x, p)
-            return _pcg(lambda d: free * hvp(free * d), -r, precond, cfg.n_cg,
+            hvp, precond = _linear_system(x, p, not cfg.gauss_newton_bending)
+            return _pcg(lambda d: free * hvp(d), -r, precond, cfg.n_cg,
                         cfg.cg_rtol, differentiable)
 
         dx, it = jax.lax.cond(done, lambda x: (jnp.zeros_like(x), jnp.int32(0)),
@@ -833,7 +835,7 @@ def _solve_implicit_bwd(res, cts):
     cfg = p.model.solver
     free = _free_mask(p.model, x.dtype)
     hvp, precond = _linear_system(x, p)
-    lam_f = _pcg(lambda d: free * hvp(free * d), free * ct, precond,
+    lam_f = _pcg(lambda d: free * hvp(d), free * ct, precond,
                  cfg.n_cg_adjoint, cfg.adjoint_rtol, differentiable=False)[0]
     lam = lam_f + (1 - free) * (ct - hvp(lam_f))
     p_bar = jax.vjp(lambda q: _residual(x, q), p)[1](-lam)[0]
