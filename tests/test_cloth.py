@@ -338,6 +338,48 @@ def test_momentum_conserved_and_energy_not_growing_over_1000_steps():
     assert float(energy[-1]) < e0  # backward Euler dissipates
 
 
+# ------------------------------------------------------------- assembled Hessian
+
+
+@pytest.mark.parametrize("case", ["plate_on_ground", "disc"])
+def test_assembled_hessian_matches_autodiff(case):
+    """Element-Hessian products equal jvp-of-grad HVPs of g to float64 round-off, the
+    Gauss–Newton bending variant equals membrane + k w ∇θ (∇θ · d), and the Jacobi
+    preconditioner is 1/|diag H| on free rows."""
+    if case == "plate_on_ground":  # some vertices below the ground: penalty active
+        m, kw = mesh.grid(5, 4, (0.3, 0.2), "xz"), dict(fixed=(0,), ground_height=-0.01)
+    else:
+        m, kw = mesh.hex_disc(3, 0.1), {}
+    model = cloth.make_model(m, k_stretch=200.0, k_bend=0.05, density=0.3, damping=0.5,
+                             **kw)
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(m.vertices + 0.03 * rng.standard_normal(m.vertices.shape))
+    zero = jnp.zeros_like(x)
+    p = cloth._Inputs(model, model.rest_x, zero, model.rest_x, zero)
+    grad_g = lambda y: cloth._grad_objective(y, p)  # noqa: E731
+    d = jnp.asarray(rng.standard_normal(x.shape))
+    ref = jax.jvp(grad_g, (x,), (d,))[1]
+    scale = float(jnp.abs(ref).max())
+    got = cloth.hessian_matvec(model, cloth.element_hessian(model, x), d)
+    np.testing.assert_allclose(got, ref, atol=1e-13 * scale)
+
+    hess_gn = cloth.element_hessian(model, x, exact_bending=False)
+    bend_ref = jax.jvp(lambda y: jax.grad(cloth.bending_energy, 1)(model, y), (x,), (d,))[1]
+    grad_theta = jax.jacrev(lambda y: cloth.dihedral_angles(model, y))(x)  # (H, n, 3)
+    kw_ = model.k_bend * model.hinge_weight
+    gn_ref = jnp.einsum("h,hia,h->ia", kw_, grad_theta,
+                        jnp.einsum("hjb,jb->h", grad_theta, d))
+    np.testing.assert_allclose(cloth.hessian_matvec(model, hess_gn, d),
+                               ref - bend_ref + gn_ref, atol=1e-13 * scale)
+
+    n = model.n_vertices
+    dense = jax.jacfwd(grad_g)(x).reshape(3 * n, 3 * n)
+    free = np.asarray(cloth._free_mask(model, x.dtype))
+    want = free / np.abs(np.diag(np.asarray(dense))).reshape(n, 3)
+    np.testing.assert_allclose(cloth._jacobi(model, cloth.element_hessian(model, x)), want,
+                               rtol=1e-12)
+
+
 # --------------------------------------------------- convergence and stress, float32
 
 
