@@ -37,15 +37,20 @@ Time integration is backward Euler written as a minimisation (Martin et al. 2011
 
 over the free vertices, then ``v_{n+1} = (x_{n+1} − x_n)/h``.  The minimisation is a
 Newton method with at most ``n_newton`` iterations, each solving ``H dx = −∇g`` with at
-most ``n_cg`` Jacobi-preconditioned conjugate-gradient iterations on matrix-free
-Hessian–vector products (``jax.jvp`` of ``jax.grad``).  Both loops are bounded.
+most ``n_cg`` Jacobi-preconditioned conjugate-gradient iterations.  ``H`` is assembled
+per element once per Newton iteration (exact 9×9 membrane blocks; the 12×12 bending
+blocks exact or, by default in the forward solve, their Gauss–Newton term
+``k_b w ∇θ∇θᵀ``, see :class:`SolverConfig`), so a CG product is a few fused kernels.
+The residual ``∇g`` is always exact, so the approximation changes how fast Newton
+converges, not what it converges to.  Both loops are bounded.
 
 Gradients (``SolverConfig.adjoint``):
 
 * ``"implicit"`` (default): a ``custom_vjp`` implementing the implicit-function theorem at
-  the solution: one CG solve of ``H λ = ∂L/∂x_{n+1}`` (H symmetric, so the transposed
-  system is the same) and one VJP of the residual w.r.t. the inputs.  Exact for the exact
-  minimiser, i.e. as exact as the forward solve is converged.
+  the solution: one CG solve of ``H λ = ∂L/∂x_{n+1}`` with the exact assembled Hessian
+  at the returned x (symmetric, so the transposed system is the same) and one VJP of the
+  residual w.r.t. the inputs.  Exact for the exact minimiser, i.e. as exact as the
+  forward and adjoint solves are converged.
 * ``"unrolled"``: reverse-mode through the fixed-count Newton/CG scans: exact for what is
   computed, whatever the convergence, at a higher cost.
 
@@ -87,6 +92,13 @@ class SolverConfig:
       n_cg_adjoint: maximum CG iterations of the implicit adjoint solve.
       adjoint_rtol: relative residual at which the adjoint CG stops [-] (the default
                 suits float32; the float64 gradient checks use 1e-12).
+      gauss_newton_bending: the forward Newton iterations use only the Gauss–Newton
+                term k_b w ∇θ∇θᵀ of the bending Hessian (PSD, rank one per hinge:
+                cheaper to build and to apply; on the towel and tortilla benchmarks
+                it costs at most ~0.15 extra Newton iterations per step and saves
+                ~40 % of the step time).  The residual, hence the converged solution,
+                and the implicit adjoint (exact Hessian) are unaffected; the
+                unrolled adjoint differentiates the iterations as computed.
     """
 
     n_newton: int = 4
@@ -110,8 +122,6 @@ class ClothModel:
       vert_area:        (n_vertices,) lumped rest area per vertex [m²].
       hinge_weight:     (n_hinges,) 3|ē|²/(Ā1+Ā2) [-].
       hinge_angle:      (n_hinges,) rest dihedral angles [rad].
-      pc_membrane:      (n_vertices,) Jacobi preconditioner membrane term / k_stretch [-].
-      pc_bend:          (n_vertices,) Jacobi preconditioner bending term / k_bend [1/m²].
       k_stretch:        () membrane stiffness [N/m].
       k_bend:           () bending stiffness [J].
       density:          () area density [kg/m²].
@@ -136,8 +146,6 @@ class ClothModel:
     vert_area: jax.Array
     hinge_weight: jax.Array
     hinge_angle: jax.Array
-    pc_membrane: jax.Array
-    pc_bend: jax.Array
     k_stretch: jax.Array
     k_bend: jax.Array
     density: jax.Array
@@ -286,14 +294,12 @@ def make_model(
         raise ValueError(f"ground_normal: expected a non-zero (3,) vector, got {ground_normal!r}")
     gn = tuple(float(c) for c in gn / np.linalg.norm(gn))
 
-    pc_mem, pc_bend = _preconditioner_terms(mesh, topo)
     dt_ = jnp.zeros((), dtype).dtype if dtype is None else jnp.dtype(dtype)
     arr = lambda a: jnp.asarray(np.asarray(a, np.float64), dt_)  # noqa: E731
     return ClothModel(
         rest_x=arr(mesh.vertices), tri_dm_inv=arr(topo.tri_dm_inv),
         tri_area=arr(topo.tri_area), vert_area=arr(topo.vert_area),
         hinge_weight=arr(topo.hinge_weight), hinge_angle=arr(topo.hinge_angle),
-        pc_membrane=arr(pc_mem), pc_bend=arr(pc_bend),
         k_stretch=arr(k_stretch), k_bend=arr(k_bend), density=arr(density),
         damping=arr(damping), gravity=arr(grav), dt=arr(dt),
         ground_height=arr(0.0 if ground_height is None else ground_height),
@@ -303,28 +309,6 @@ def make_model(
         hinges_t=tuple(map(tuple, topo.hinges.tolist())),
         attach=attach, fixed=fixed, ground=ground_height is not None,
         ground_normal=gn, solver=solver)
-
-
-def _preconditioner_terms(mesh, topo):
-    """Per-vertex diagonal estimates of the membrane (per unit k_stretch) and bending
-    (per unit k_bend) Hessians at the rest shape, for the Jacobi preconditioner."""
-    n = mesh.n_vertices
-    f = np.asarray(mesh.faces)
-    dmi = topo.tri_dm_inv
-    b = np.stack([-(dmi[:, 0] + dmi[:, 1]), dmi[:, 0], dmi[:, 1]], 1)  # (F, 3, 2)
-    pc_mem = np.zeros(n)
-    np.add.at(pc_mem, f.ravel(), (topo.tri_area[:, None] * np.sum(b * b, -1)).ravel())
-    pc_bend = np.zeros(n)
-    if len(topo.hinges):
-        v, h = mesh.vertices, topo.hinges
-        e = np.linalg.norm(v[h[:, 1]] - v[h[:, 0]], axis=1)
-        ha = 2 * np.linalg.norm(np.cross(v[h[:, 1]] - v[h[:, 0]], v[h[:, 2]] - v[h[:, 0]]), axis=1) / e
-        hb = 2 * np.linalg.norm(np.cross(v[h[:, 1]] - v[h[:, 0]], v[h[:, 3]] - v[h[:, 0]]), axis=1) / e
-        ga, gb = 1 / ha**2, 1 / hb**2
-        w = topo.hinge_weight
-        for col, val in ((0, (ga + gb) / 4), (1, (ga + gb) / 4), (2, ga), (3, gb)):
-            np.add.at(pc_bend, h[:, col], w * val)
-    return pc_mem, pc_bend
 
 
 def init_state(model: ClothModel, x=None, v=None) -> ClothState:
