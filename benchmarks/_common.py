@@ -34,6 +34,7 @@ def environment() -> dict[str, Any]:
         cpu=cpu,
         n_cpu=os.cpu_count(),
         python=platform.python_version(),
+        xla_flags=os.environ.get("XLA_FLAGS", ""),
         loadavg=os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         time=time.strftime("%Y-%m-%dT%H:%M:%S"),
     )

@@ -12,7 +12,9 @@ For every P2G formulation (``Model.p2g_mode``: window, scatter, segment_sum, fus
 times the forward pass (a jitted ``mpm.rollout`` of ``FWD_STEPS`` substeps, best of a few runs)
 and, for the default formulation and the plain 27-scatter one, forward + backward of
 ``BWD_STEPS`` substeps (``jax.grad`` of the mean final y w.r.t. the initial velocities through
-``rollout(checkpoint="step")``), in float32 and float64.  The Taichi (and Warp, if installed)
+``rollout(checkpoint="step")``), in float32 and float64.  Particle order (float32, window):
+the lattice order (already cell-coherent), a random order, and that random order after
+``mpm.sort_by_cell`` (rows ``window/shuffled`` and ``window/sorted``).  The Taichi (and Warp, if installed)
 peers of ``benchmarks/peers/`` run the same 3D scenes in the same invocation; the ratios and a
 physics cross-check (centre of mass after 100 and 1000 substeps, mean/min det F after 1000,
 sum of dloss/dv0_y) are printed.  Every run records the load average (other processes share
@@ -181,6 +183,26 @@ def main(argv=None) -> None:
                     row.update(physics(model, state))
                 print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items() if not isinstance(v, list)})
                 rows.append(row)
+            if dname == "float32" and "window" in modes:
+                # Particle order: the lattice above is already cell-coherent; a random
+                # order (particles mixed by the flow) and the same after mpm.sort_by_cell.
+                model, state = build(dim, n_grid, n_side, dtype, "window")
+                shuf = np.random.default_rng(0).permutation(model.n_particles)
+                model = model.replace(particle_material=model.particle_material[shuf],
+                                      particle_vol=model.particle_vol[shuf], particle_group=model.particle_group[shuf])
+                state = jax.tree_util.tree_map(lambda a: a[shuf], state)
+                for order in ("shuffled", "sorted"):
+                    if order == "sorted":
+                        t0 = time.perf_counter()
+                        model, state, _ = jax.block_until_ready(jax.jit(mpm.sort_by_cell)(model, state))
+                        sort_s = time.perf_counter() - t0
+                    row = dict(engine="jax", scene=scene, dtype=dname, p2g_mode=f"window/{order}",
+                               n_particles=model.n_particles)
+                    row.update(forward(model, state, fwd_steps, repeat))
+                    if order == "sorted":
+                        row["sort_s_incl_compile"] = sort_s
+                    print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()})
+                    rows.append(row)
     peers = []
     if not args.no_peers:
         for scene in scenes:

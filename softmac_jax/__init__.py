@@ -20,4 +20,8 @@ Physics modules import only types/math/scan and each other downwards
 (contact -> mpm, sdf); nothing imports render or cli.
 """
 
+from softmac_jax import _xla_flags
+
+_xla_flags.apply()  # XLA:CPU options (see _xla_flags); before any backend is created
+
 __version__ = "0.1.0"

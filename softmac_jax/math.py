@@ -362,6 +362,12 @@ def polar_rotation(F: jax.Array, n_iter: int | None = None):
     if d != 3:
         raise ValueError(f"polar_rotation: matrices must be 2x2 or 3x3, got {F.shape}")
     n_iter = _polar_iterations(dtype) if n_iter is None else int(n_iter)
+    return _polar3(n_iter, F)
+
+
+def _polar3_newton(n_iter: int, F: jax.Array):
+    n = F.shape[0]
+    dtype = F.dtype
     Ft = jnp.transpose(F.reshape(n, 9))
     one = jnp.where(jnp.isnan(Ft[0]), 0.0, 1.0).astype(dtype)
     X = [Ft[k] for k in range(9)]
@@ -389,6 +395,52 @@ def polar_rotation(F: jax.Array, n_iter: int | None = None):
         X = [Xn[k] for k in range(9)]
     R = jnp.transpose(jnp.stack(X)).reshape(n, 3, 3)
     return R, det0, change
+
+
+def _cofactor3(F):
+    """(n, 3, 3) cofactor matrix det(F) F^-T, as explicit products."""
+    c = [[F[:, (i + 1) % 3, (j + 1) % 3] * F[:, (i + 2) % 3, (j + 2) % 3]
+          - F[:, (i + 1) % 3, (j + 2) % 3] * F[:, (i + 2) % 3, (j + 1) % 3] for j in range(3)] for i in range(3)]
+    return jnp.stack([jnp.stack(r, -1) for r in c], -2)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _polar3(n_iter, F):
+    return _polar3_newton(n_iter, F)
+
+
+def _polar3_fwd(n_iter, F):
+    R, det, change = _polar3_newton(n_iter, F)
+    return (R, det, change), (F, R)
+
+
+def _polar3_bwd(n_iter, res, cts):
+    """Analytic adjoint of the polar rotation (no differentiation through the
+    Newton iterations): with S = R^T F, dR = R [w]_x where
+    (tr(S) I - S) w = axial(R^T dF - dF^T R); hence
+    F_bar = R [y]_x, (tr(S) I - S) y = axial(R^T R_bar - R_bar^T R)."""
+    F, R = res
+    Rbar, detbar, _ = cts
+    Rt = jnp.swapaxes(R, -1, -2)
+    M = esum(Rt[:, :, :, None] * Rbar[:, None, :, :], axis=2)  # R^T R_bar
+    a = jnp.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], -1)
+    S = esum(Rt[:, :, :, None] * F[:, None, :, :], axis=2)
+    S = 0.5 * (S + jnp.swapaxes(S, -1, -2))
+    tr = S[:, 0, 0] + S[:, 1, 1] + S[:, 2, 2]
+    H = tr[:, None, None] * jnp.eye(3, dtype=F.dtype) - S
+    cH = _cofactor3(H)  # symmetric: H^-1 = cof(H) / det(H)
+    detH = H[:, 0, 0] * cH[:, 0, 0] + H[:, 0, 1] * cH[:, 0, 1] + H[:, 0, 2] * cH[:, 0, 2]
+    ok = detH > 0
+    y = esum(cH * a[:, None, :], axis=-1) * jnp.where(ok, 1.0 / jnp.where(ok, detH, 1.0), 0.0)[:, None]
+    z = jnp.zeros_like(y[:, 0])
+    Y = jnp.stack([jnp.stack([z, -y[:, 2], y[:, 1]], -1), jnp.stack([y[:, 2], z, -y[:, 0]], -1),
+                   jnp.stack([-y[:, 1], y[:, 0], z], -1)], -2)
+    Fbar = esum(R[:, :, :, None] * Y[:, None, :, :], axis=2)
+    Fbar = Fbar + detbar[:, None, None] * _cofactor3(F)
+    return (Fbar,)
+
+
+_polar3.defvjp(_polar3_fwd, _polar3_bwd)
 
 
 def _esum_list(xs, op):

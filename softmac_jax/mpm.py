@@ -34,7 +34,18 @@ Materials (per particle, several in one scene):
   SIGGRAPH 2016), no hardening, no cohesion.
 
 The SVD-based materials use ``softmac_jax.math.isotropic_map``, whose
-gradient stays finite and exact at repeated singular values (F = I).
+gradient stays finite and exact at repeated singular values (F = I).  A scene
+whose only SVD material is ``ELASTIC`` takes R from a Newton polar
+decomposition (``math.polar_rotation``, analytic adjoint) instead, falling back
+to the signed SVD for the whole substep (``lax.cond``) when some det F is small
+or R is unconverged.
+
+Performance notes (XLA:CPU; the benchmarks are in ``benchmarks/``): the
+"window" P2G is one scatter-add of each particle's 3^d x (d + 1) block; G2P
+gathers 3^d rows.  Both have hand-written VJPs (``_window_p2g``,
+``_window_g2p``): the P2G cotangent is 3^d row gathers, the G2P grid cotangent
+one window scatter, instead of autodiff's window gather / 3^d row scatters and
+short reductions.  ``sort_by_cell`` reorders particles by cell.
 
 Units: SI (m, s, kg, Pa).  In 2D, "volume" is area [m^2] and densities are
 [kg/m^2]; stresses then carry [N/m].
@@ -47,6 +58,7 @@ parameters, particle volumes) is a pytree leaf.
 from __future__ import annotations
 
 import enum
+from functools import partial
 import itertools
 import math
 import warnings
@@ -278,14 +290,19 @@ def _node_terms(model: Model, st: Stencil):
 
 
 def _stencil_weights(st: Stencil) -> jax.Array:
-    """(n, 3, ..., 3) tensor-product weights w_ip over the 3^d stencil."""
+    """(n, 3, ..., 3) tensor-product weights w_ip over the 3^d stencil.
+
+    Materialised (contiguous, computed once): its consumers, the P2G values
+    and the G2P sums, otherwise recompute the products from the strided
+    (3, n, d) layout for every one of their elements.
+    """
     w = st.weights
     d = w.shape[-1]
     W = None
     for k in range(d):
         wk = jnp.moveaxis(w[:, :, k], 0, -1).reshape((-1,) + (1,) * k + (3,) + (1,) * (d - 1 - k))
         W = wk if W is None else W * wk
-    return W
+    return _materialize(W)
 
 
 def _offset_grids(d: int, dtype):
@@ -495,12 +512,11 @@ def p2g(model: Model, state: State, st: Stencil, tau: jax.Array, impulse: Option
         return _p2g_scatter(model, state, st, tau, impulse)
     if mode not in P2G_MODES:
         raise ValueError(f"p2g_mode: unknown P2G formulation {mode!r}; use one of {P2G_MODES}")
-    vals = _p2g_values(model, state, st, tau, impulse)
     d = model.dim
     if mode == "window":
-        g = jnp.zeros(tuple(model.n_grid) + (d + 1,), vals.dtype)
-        g = jax.lax.scatter_add(g, st.base, vals, jax.lax.ScatterDimensionNumbers(**_window_dnums(d)))
-        return g.reshape(model.n_nodes, d + 1)
+        q4, A4 = _p2g_coefficients(model, state, st, tau, impulse)
+        return _window_p2g(tuple(model.n_grid), q4, A4, _stencil_weights(st), st.base)
+    vals = _p2g_values(model, state, st, tau, impulse)
     n = vals.shape[0]
     rows = vals.reshape(n, 3**d, d + 1)
     idx = _stencil_node_index(model, st)  # (n, 3^d)
@@ -523,6 +539,90 @@ def _stencil_node_index(model: Model, st: Stencil) -> jax.Array:
     flat_base = jnp.sum(st.base * jnp.asarray(strides, jnp.int32), axis=-1)
     off = np.indices((3,) * d).reshape(d, -1).T @ strides
     return flat_base[:, None] + jnp.asarray(off, jnp.int32)[None, :]
+
+
+def _p2g_coefficients(model: Model, state: State, st: Stencil, tau: jax.Array, impulse):
+    """Per-particle P2G coefficients q4 (n, d + 1), A4 (n, d + 1, d); see _p2g_values."""
+    m = particle_mass(model)
+    scale = -model.dt * 4.0 / (model.dx * model.dx)
+    affine = (scale * model.particle_vol)[:, None, None] * tau + m[:, None, None] * state.C
+    mv = m[:, None] * state.v
+    if impulse is not None:
+        mv = mv + impulse
+    q = mv - model.dx * _esum(affine * st.fx[:, None, :], axis=-1)
+    q4 = _materialize(jnp.concatenate([q, m[:, None]], axis=-1))
+    A4 = _materialize(jnp.concatenate([model.dx * affine, jnp.zeros_like(affine[:, :1])], axis=1))
+    return q4, A4
+
+
+def _expand(q4: jax.Array, A4: jax.Array, W: jax.Array) -> jax.Array:
+    """(n, 3, ..., 3, c) window values W_o (q4 + A4 o) of every stencil node o."""
+    d = A4.shape[-1]
+    lead = (slice(None),) + (None,) * d
+    lin = q4[lead]
+    for k, Ok in enumerate(_offset_grids(d, q4.dtype)):
+        lin = lin + A4[lead + (slice(None), k)] * Ok[..., None]
+    return W[..., None] * lin
+
+
+def _window_rows(g: jax.Array, n_grid: tuple, base: jax.Array):
+    """Yield (offset o, rows g[base + o] (n, c)) for the 3^d stencil nodes of g (n_nodes, c)."""
+    d = len(n_grid)
+    strides = np.cumprod((1,) + tuple(n_grid[::-1]))[:-1][::-1]
+    flat = jnp.sum(base * jnp.asarray(strides, jnp.int32), axis=-1)
+    for off in _offsets(d):
+        yield off, g[flat + int(np.dot(off, strides))]
+
+
+def _window_cotangents(n_grid: tuple, gbar: jax.Array, q4, A4, W, base):
+    """Cotangents of (q4, A4, W) for the window values W_o (q4 + A4 o) scattered to
+    the grid, from the grid cotangent gbar (n_nodes, c): 3^d row gathers and
+    explicit sums (their autodiff transpose is a slow window gather plus
+    short reductions on XLA:CPU)."""
+    d = len(n_grid)
+    n = W.shape[0]
+    Wf = W.reshape(n, 3**d)
+    qbar = None
+    Abar = [None] * d
+    Wbar = []
+    for j, (off, g) in enumerate(_window_rows(gbar, n_grid, base)):
+        wg = Wf[:, j : j + 1] * g
+        qbar = wg if qbar is None else qbar + wg
+        lin = q4
+        for k in range(d):
+            if off[k]:
+                t = wg if off[k] == 1 else 2.0 * wg
+                Abar[k] = t if Abar[k] is None else Abar[k] + t
+                lin = lin + float(off[k]) * A4[:, :, k]
+        Wbar.append(_esum(g * lin, axis=-1))
+    Abar = jnp.stack([a if a is not None else jnp.zeros_like(qbar) for a in Abar], axis=-1)
+    return qbar, Abar, jnp.stack(Wbar, axis=-1).reshape(W.shape)
+
+
+def _scatter_window(n_grid: tuple, vals: jax.Array, base: jax.Array) -> jax.Array:
+    d = len(n_grid)
+    g = jnp.zeros(tuple(n_grid) + (vals.shape[-1],), vals.dtype)
+    g = jax.lax.scatter_add(g, base, vals, jax.lax.ScatterDimensionNumbers(**_window_dnums(d)))
+    return g.reshape(-1, vals.shape[-1])
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _window_p2g(n_grid: tuple, q4, A4, W, base):
+    """Grid (n_nodes, c) = sum_p scatter of W_o (q4 + A4 o): one window scatter-add."""
+    return _scatter_window(n_grid, _expand(q4, A4, W), base)
+
+
+def _window_p2g_fwd(n_grid, q4, A4, W, base):
+    return _window_p2g(n_grid, q4, A4, W, base), (q4, A4, W, base)
+
+
+def _window_p2g_bwd(n_grid, res, gbar):
+    q4, A4, W, base = res
+    qbar, Abar, Wbar = _window_cotangents(n_grid, gbar, q4, A4, W, base)
+    return qbar, Abar, Wbar, None
+
+
+_window_p2g.defvjp(_window_p2g_fwd, _window_p2g_bwd)
 
 
 def _p2g_values(model: Model, state: State, st: Stencil, tau: jax.Array, impulse):
@@ -602,6 +702,31 @@ def _p2g_gather(model: Model, st: Stencil, rows: jax.Array) -> jax.Array:
         r = rows[order[pos], k]  # (n_nodes, cap, d + 1)
         g = g + jnp.sum(jnp.where(valid[..., None], r, 0.0), axis=1)
     return jnp.where(overflow, jnp.nan, g)
+
+
+def sort_by_cell(model: Model, state: State):
+    """Reorder particles by the flat index of their stencil base cell.
+
+    Particles sharing cells become contiguous, which makes the P2G scatter
+    and the G2P gathers touch memory in order.  Physics is unchanged (the
+    particle set is the same); every per-particle array of the model and the
+    state is permuted.  Re-sort every few hundred substeps as particles mix.
+
+    Returns:
+      (model, state, perm) with ``new[i] = old[perm[i]]`` (perm (n,) int32;
+      ``jnp.argsort(perm)`` undoes it).
+    """
+    st = stencil(model, state.x)
+    strides = np.cumprod((1,) + tuple(model.n_grid[::-1]))[:-1][::-1]
+    key = jnp.sum(st.base * jnp.asarray(strides, jnp.int32), axis=-1)
+    perm = jnp.argsort(key, stable=True).astype(jnp.int32)
+    state = jax.tree_util.tree_map(lambda a: a[perm], state)
+    model = model.replace(
+        particle_material=model.particle_material[perm],
+        particle_vol=model.particle_vol[perm],
+        particle_group=model.particle_group[perm],
+    )
+    return model, state, perm
 
 
 def node_index(model: Model) -> jax.Array:
@@ -684,16 +809,55 @@ def g2p_velocity(model: Model, st: Stencil, grid_v: jax.Array):
 
     3^d row gathers accumulated in one fused loop (measured ~8 % faster on
     CPU here than one windowed gather of the 3^d x d block per particle).
+    The VJP is written by hand (``_window_g2p``): one window scatter-add for
+    the grid cotangent instead of the 3^d row scatters autodiff would emit.
     """
+    return _window_g2p(tuple(model.n_grid), float(model.dx), grid_v, _stencil_weights(st), st.fx, st.base)
+
+
+def _g2p_forward(n_grid, dx, grid_v, W, fx, base):
+    d = len(n_grid)
+    n = W.shape[0]
+    Wf = W.reshape(n, 3**d)
+    # B = sum_o w_o v_o (x_o - x_p)^T = dx (sum_o w_o v_o o^T - v fx^T): the
+    # offsets o are static, so the first sum only takes the o_k = 1, 2 terms.
     v = None
-    B = None
-    for idx, w, dpos in _node_terms(model, st):
-        gv = grid_v[idx]
-        wv = w[:, None] * gv
+    M = [None] * d
+    for j, (off, g) in enumerate(_window_rows(grid_v, n_grid, base)):
+        wv = Wf[:, j : j + 1] * g
         v = wv if v is None else v + wv
-        outer = wv[:, :, None] * dpos[:, None, :]
-        B = outer if B is None else B + outer
-    return v, B * (4.0 / (model.dx * model.dx))
+        for k in range(d):
+            if off[k]:
+                t = wv if off[k] == 1 else 2.0 * wv
+                M[k] = t if M[k] is None else M[k] + t
+    B = jnp.stack(M, axis=-1) - v[:, :, None] * fx[:, None, :]
+    return v, B * (4.0 / dx)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _window_g2p(n_grid, dx, grid_v, W, fx, base):
+    return _g2p_forward(n_grid, dx, grid_v, W, fx, base)
+
+
+def _window_g2p_fwd(n_grid, dx, grid_v, W, fx, base):
+    v, C = _g2p_forward(n_grid, dx, grid_v, W, fx, base)
+    return (v, C), (grid_v, W, fx, base, v)
+
+
+def _window_g2p_bwd(n_grid, dx, res, cts):
+    grid_v, W, fx, base, v = res
+    vbar, Cbar = cts
+    s = 4.0 / dx
+    # dL/dg_o = w_o (q + A o) with q = vbar - s Cbar fx, A = s Cbar: the P2G window pattern.
+    A = s * Cbar
+    q = vbar - _esum(A * fx[:, None, :], axis=-1)
+    gbar = _scatter_window(n_grid, _expand(q, A, W), base)
+    _, _, Wbar = _window_cotangents(n_grid, grid_v, q, A, W, base)
+    fxbar = -_esum(A * v[:, :, None], axis=1)
+    return gbar, Wbar, fxbar, None
+
+
+_window_g2p.defvjp(_window_g2p_fwd, _window_g2p_bwd)
 
 
 def g2p(model: Model, state: State, st: Stencil, grid_v: jax.Array, F_new: jax.Array) -> State:

@@ -620,6 +620,87 @@ def test_second_call_does_not_recompile(ck_reference):
     assert _ck_grad._cache_size() == cache_before
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_hand_written_transfer_vjps_match_autodiff(dim):
+    """The custom VJPs of the window P2G and of G2P equal plain autodiff (the
+    "scatter" P2G, and G2P written with per-offset row gathers) to round-off,
+    w.r.t. positions, velocities, C and stress (float64)."""
+    n_grid = 12
+    dx = 1.0 / n_grid
+    rng = np.random.default_rng(dim)
+    x, vol = mpm.sample_box([0.3] * dim, [0.55] * dim, dx, per_cell_axis=2, jitter=0.3)
+    model = mpm.make_model(dim=dim, n_grid=n_grid, dt=1e-4, materials=[dict(kind="elastic", E=1e3, nu=0.3, rho=1e3)],
+                           particle_x=x, particle_vol=vol, walls="slip", bound=2)
+    n = len(x)
+    v = jnp.asarray(rng.normal(size=(n, dim)))
+    C = jnp.asarray(rng.normal(size=(n, dim, dim)))
+    tau = jnp.asarray(rng.normal(size=(n, dim, dim)) * 10.0)
+    Wg = jnp.asarray(rng.normal(size=(model.n_nodes, dim + 1)))
+    xj = jnp.asarray(x)
+
+    def p2g_loss(x, v, C, tau, mode):
+        m = model.replace(p2g_mode=mode)
+        st = mpm.stencil(m, x)
+        state = mpm.State(x=x, v=v, F=jnp.broadcast_to(jnp.eye(dim), C.shape), C=C)
+        return jnp.sum(Wg * mpm.p2g(m, state, st, tau))
+
+    ga = jax.grad(p2g_loss, argnums=(0, 1, 2, 3))(xj, v, C, tau, "window")
+    gb = jax.grad(p2g_loss, argnums=(0, 1, 2, 3))(xj, v, C, tau, "scatter")
+    for a, b in zip(ga, gb):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-10 * float(jnp.abs(b).max()))
+
+    gv = jnp.asarray(rng.normal(size=(model.n_nodes, dim)))
+    Wv = jnp.asarray(rng.normal(size=(n, dim)))
+    WC = jnp.asarray(rng.normal(size=(n, dim, dim)))
+
+    def g2p_ref(x, gv):
+        st = mpm.stencil(model, x)
+        v_p, B = None, None
+        for idx, w, dpos in mpm._node_terms(model, st):
+            wv = w[:, None] * gv[idx]
+            v_p = wv if v_p is None else v_p + wv
+            o = wv[:, :, None] * dpos[:, None, :]
+            B = o if B is None else B + o
+        return v_p, B * (4.0 / dx**2)
+
+    def g2p_new(x, gv):
+        return mpm.g2p_velocity(model, mpm.stencil(model, x), gv)
+
+    def loss(fn):
+        return lambda x, gv: jnp.sum(Wv * fn(x, gv)[0]) + jnp.sum(WC * fn(x, gv)[1])
+
+    for a, b in zip(g2p_new(xj, gv), g2p_ref(xj, gv)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12 * float(jnp.abs(b).max()))
+    ga = jax.grad(loss(g2p_new), argnums=(0, 1))(xj, gv)
+    gb = jax.grad(loss(g2p_ref), argnums=(0, 1))(xj, gv)
+    for a, b in zip(ga, gb):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-10 * float(jnp.abs(b).max()))
+
+
+def test_sort_by_cell_is_a_permutation_with_the_same_physics():
+    """Sorting particles by cell (all five materials, control groups) changes
+    only their order: after 20 substeps the unsorted trajectories agree to
+    round-off (float64) and the base cells come out non-decreasing."""
+    model = _model2()
+    rng = np.random.default_rng(5)
+    v0 = _velocities(X_LOW, BLOB, LOW_CENTRES)
+    state = mpm.init_state(model, X_LOW, v0)
+    shuffle = rng.permutation(model.n_particles)
+    model_s = model.replace(particle_material=model.particle_material[shuffle], particle_vol=model.particle_vol[shuffle],
+                            particle_group=model.particle_group[shuffle])
+    state_s = jax.tree_util.tree_map(lambda a: a[shuffle], state)
+    model_o, state_o, perm = mpm.sort_by_cell(model_s, state_s)
+    st = mpm.stencil(model_o, state_o.x)
+    key = np.asarray(st.base[:, 0]) * model.n_grid[1] + np.asarray(st.base[:, 1])
+    assert np.all(np.diff(key) >= 0)
+    acts = jnp.asarray(rng.normal(size=(20, model.n_groups, 2)) * 1e-3)
+    ref = mpm.rollout(model, state, acts)[0]
+    got = mpm.rollout(model_o, state_o, acts)[0]
+    undo = np.argsort(shuffle[np.asarray(perm)])
+    for a, b in ((got.x, ref.x), (got.v, ref.v), (got.F, ref.F), (got.C, ref.C)):
+        np.testing.assert_allclose(np.asarray(a)[undo], np.asarray(b), rtol=0, atol=1e-12 * max(1.0, float(jnp.abs(b).max())))
+
+
 # ===========================================================================
 # Validation: every bad input raises a ValueError naming the field
 # ===========================================================================
