@@ -1,13 +1,16 @@
 """Cloth benchmark (issue 5): towel (144 V) and tortilla (217 V), float32, this CPU.
 
 Measures
-  * one step in a scanned 200-step rollout (target <= 1 ms),
+  * one step in a scanned 200-step rollout (target <= 1 ms), with the default solver
+    (Gauss-Newton bending term in the forward Newton Hessian) and with the exact one,
   * the gradient of a loss on the final state through 200 steps, for both adjoints
     ("implicit" custom_vjp and "unrolled"; target <= 2 s),
   * time against accuracy of the implicit solve: for fixed Newton / CG budgets (tol = 0
-    so every iteration runs), the per-step time, the residual |∇g|/m [m/s²] and the
-    position error [m] of one step against a float64, tightly converged solve from the
-    same states ("equilibrium error" of the backward-Euler system).
+    so every iteration runs) and for the default, tolerance-driven solver (with the
+    Gauss-Newton and with the exact bending Hessian), the per-step time, the residual
+    |∇g|/m [m/s²] and the position error [m] of one step against a float64, tightly
+    converged solve from the same states ("equilibrium error" of the backward-Euler
+    system).
 
 Run from the repo root:  python benchmarks/cloth.py [--quick]
 Writes benchmarks/results/cloth.json and cloth.png.
@@ -106,8 +109,12 @@ def bench_accuracy(name, budgets, n_samples, repeat):
     one = jax.jit(lambda s, a, fe: cloth.step(ref_mdl, s, a, fe).x)
     refs = [one(s, acts[i + 1], f[i + 1]) for s, i in zip(states, idx)]
     rows = []
-    for n_newton, n_cg in budgets:
-        solver = cloth.SolverConfig(n_newton=n_newton, n_cg=n_cg, tol=0.0, cg_rtol=0.0)
+    configs = [(f"{n_newton}x{n_cg}", cloth.SolverConfig(n_newton=n_newton, n_cg=n_cg,
+                                                         tol=0.0, cg_rtol=0.0))
+               for n_newton, n_cg in budgets]
+    configs += [("default", cloth.SolverConfig()),
+                ("default, exact bending", cloth.SolverConfig(gauss_newton_bending=False))]
+    for label, solver in configs:
         mdl, acts32, f32 = scene(name, jnp.float32, solver)
         step = jax.jit(lambda s, a, fe: cloth.step_with_info(mdl, s, a, fe))
         errs, res = [], []
@@ -119,9 +126,8 @@ def bench_accuracy(name, budgets, n_samples, repeat):
         roll = jax.jit(lambda s: cloth.rollout(mdl, s, acts32, f32))
         s0 = cloth.init_state(mdl)
         sec = timeit(lambda: jax.block_until_ready(roll(s0)), repeat=repeat)
-        rows.append(dict(mesh=name, n_newton=n_newton, n_cg=n_cg,
-                         step_ms=1e3 * sec / acts.shape[0], residual=float(np.mean(res)),
-                         x_err_max=float(np.max(errs))))
+        rows.append(dict(mesh=name, solver=label, step_ms=1e3 * sec / acts.shape[0],
+                         residual=float(np.mean(res)), x_err_max=float(np.max(errs))))
     return rows
 
 
@@ -137,6 +143,11 @@ def main():
     for name in ("towel", "tortilla"):
         r = dict(mesh=name, **bench_rollout(name, cloth.SolverConfig(), repeat))
         print(r, flush=True)
+        # the forward Newton Hessian's bending term: Gauss-Newton (default) vs exact
+        ex = bench_rollout(name, cloth.SolverConfig(gauss_newton_bending=False), repeat)
+        print(name, "exact bending Hessian", ex, flush=True)
+        r.update(step_ms_exact_bending=ex["step_ms"], newton_mean_exact_bending=ex["newton_mean"],
+                 cg_mean_exact_bending=ex["cg_mean"])
         for adjoint in ("implicit", "unrolled"):
             g = bench_grad(name, adjoint, repeat)
             print(name, adjoint, g, flush=True)
@@ -148,7 +159,8 @@ def main():
         print(acc[-len(budgets):], flush=True)
     print("\nstep and gradient (float32, default SolverConfig)")
     print_table(rows, ["mesh", "step_ms", "newton_mean", "cg_mean", "residual_max",
-                       "converged", "grad_implicit_s", "grad_unrolled_s", "compile_s"])
+                       "converged", "grad_implicit_s", "grad_unrolled_s", "compile_s",
+                       "step_ms_exact_bending", "newton_mean_exact_bending"])
     print("\ntime vs accuracy of the implicit solve (tol = 0: fixed budgets)")
     print_table(acc)
     load1 = os.getloadavg()[0]
@@ -164,12 +176,14 @@ def main():
 
         fig, ax = plt.subplots(figsize=(6, 4))
         for name, mk in (("towel", "o"), ("tortilla", "s")):
-            pts = [a for a in acc if a["mesh"] == name]
+            pts = [a for a in acc if a["mesh"] == name and "x" in a["solver"]]
             ax.loglog([p["step_ms"] for p in pts], [max(p["x_err_max"], 1e-12) for p in pts],
                       mk + "-", label=name)
             for p in pts:
-                ax.annotate(f"{p['n_newton']}x{p['n_cg']}", (p["step_ms"], p["x_err_max"]),
-                            fontsize=7)
+                ax.annotate(p["solver"], (p["step_ms"], p["x_err_max"]), fontsize=7)
+            dflt = [a for a in acc if a["mesh"] == name and a["solver"] == "default"]
+            ax.loglog([p["step_ms"] for p in dflt], [p["x_err_max"] for p in dflt], mk,
+                      mfc="none", ms=10, label=f"{name}, default (tol-driven)")
         ax.set_xlabel("time per step [ms] (float32, scanned rollout)")
         ax.set_ylabel("one-step position error vs float64 solve [m]")
         ax.legend()
