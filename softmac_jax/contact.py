@@ -398,7 +398,7 @@ def _forecast_band(model, state, st, v_hat, mass, colliders, cstates, config, ba
     """
     x = state.x
     n = x.shape[0]
-    idx_set = jnp.nonzero(any_band, size=capacity, fill_value=n)[0]  # n: padding, dropped by sets
+    idx_set = _compact(any_band, capacity)  # n: padding, dropped by sets
     valid = idx_set < n
     idx = jnp.minimum(idx_set, n - 1)  # padding gathers a real particle, masked below
     sub = mpm.Stencil(base=st.base[idx], fx=st.fx[idx], weights=st.weights[:, idx])  # clamped gathers
@@ -420,6 +420,12 @@ def _forecast_band(model, state, st, v_hat, mass, colliders, cstates, config, ba
         aux["eq4_before"] = jnp.sum(r**2)
         res = interpolate(model, st, delta).at[idx_set].add(r, mode="drop")  # W^T v - v_tgt
         aux["eq4_after"] = jnp.sum(res**2)
+    if len(colliders) == 1 and config.normalize:
+        # The node impulses -m_i delta_i = alpha W (m_b r) sum to alpha sum_p m_p r_p,
+        # and their moment to that of the particles (sum_i w_ip x_i = x_p for
+        # quadratic B-splines): the wrench is computed on the band particles.
+        w = _wrench(model.dim, cstates[0].position, xb, alpha * m_b * r, model.dt)
+        return v, w[None], aux
     if len(colliders) == 1:
         xg = mpm.node_position(model, v.dtype)
         w = _wrench(model.dim, cstates[0].position, xg, -mass[:, None] * delta, model.dt)
@@ -427,6 +433,27 @@ def _forecast_band(model, state, st, v_hat, mass, colliders, cstates, config, ba
     dv = interpolate(model, st, delta)
     full_changes = [jnp.zeros_like(x).at[idx_set].set(c, mode="drop") for c in changes]
     return v, _split_wrenches(model, x, mpm.particle_mass(model), dv, full_changes, dists, cstates, model.dt), aux
+
+
+def _compact(mask: jax.Array, size: int) -> jax.Array:
+    """(size,) int32 indices of the True entries of mask (n,) in order, padded with n.
+
+    ``jnp.nonzero(mask, size=size)`` without XLA:CPU's slow cumsum (a reduce
+    window, ~160 us for 14k entries here): the prefix count is two small
+    triangular matmuls over 128-blocks, exact in float32 below 2^24 entries.
+    """
+    n = mask.shape[0]
+    if n >= 2**24:
+        pos = jnp.cumsum(mask.astype(jnp.int32)) - 1
+    else:
+        m = 128
+        nb = -(-n // m)
+        x = jnp.pad(mask.astype(jnp.float32), (0, nb * m - n)).reshape(nb, m)
+        inner = x @ jnp.triu(jnp.ones((m, m), jnp.float32))
+        off = inner[:, -1] @ jnp.triu(jnp.ones((nb, nb), jnp.float32), 1)
+        pos = (inner + off[:, None]).reshape(-1)[:n].astype(jnp.int32) - 1
+    tgt = jnp.where(mask, pos, size)
+    return jnp.full((size,), n, jnp.int32).at[tgt].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
 
 
 def forecast_contact(model: mpm.Model, state: mpm.State, st, v_hat, mass, colliders, cstates, config):
