@@ -221,18 +221,29 @@ def _pose(state: ColliderState, dtype) -> tuple[jax.Array, jax.Array]:
 def to_local(state: ColliderState, x: jax.Array) -> jax.Array:
     """World points (…, dim) [m] → body-frame points Rᵀ (x − p) (…, dim) [m]."""
     p, r = _pose(state, x.dtype)
-    return (x - p) @ r
+    return _vecmat(x - p, r)
 
 
 def to_world(state: ColliderState, x_local: jax.Array) -> jax.Array:
     """Body-frame points (…, dim) [m] → world points p + R x_l (…, dim) [m]."""
     p, r = _pose(state, x_local.dtype)
-    return x_local @ r.T + p
+    return _vecmat(x_local, r.T) + p
 
 
 def to_world_dir(state: ColliderState, n: jax.Array) -> jax.Array:
     """Body-frame directions (…, dim) → world directions R n (…, dim)."""
-    return n @ rotation_matrix(state).astype(n.dtype).T
+    return _vecmat(n, rotation_matrix(state).astype(n.dtype).T)
+
+
+def _vecmat(x: jax.Array, m: jax.Array) -> jax.Array:
+    """x @ m for points x (..., d) and a small (d, d) matrix, as explicit
+    broadcast sums: a tiny dot_general is a slow library call on XLA:CPU
+    (about 40 % of a 2D ring SDF evaluation here), elementwise code fuses."""
+    d = m.shape[0]
+    out = x[..., 0:1] * m[0]
+    for k in range(1, d):
+        out = out + x[..., k : k + 1] * m[k]
+    return out
 
 
 def point_velocity(state: ColliderState, x: jax.Array) -> jax.Array:
