@@ -1,6 +1,6 @@
 """Peak host memory of reverse-mode MPM rollouts under each checkpoint policy.
 
-Scene: an elastic (fixed-corotated, SVD) cube of ~10k particles falling onto
+Scene: an elastic (fixed-corotated, polar path) cube of ~10k particles falling onto
 the floor of a 32^3 grid in 3D, float32; loss = sum of the final positions and
 velocities squared; ``jax.grad`` w.r.t. the initial velocities and Young's
 modulus through ``mpm.rollout(..., checkpoint=policy)`` of 2,000 substeps.

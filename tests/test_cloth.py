@@ -358,25 +358,25 @@ def test_assembled_hessian_matches_autodiff(case):
     p = cloth._Inputs(model, model.rest_x, zero, model.rest_x, zero)
     grad_g = lambda y: cloth._grad_objective(y, p)  # noqa: E731
     d = jnp.asarray(rng.standard_normal(x.shape))
-    ref = jax.jvp(grad_g, (x,), (d,))[1]
+    ref = jax.jit(lambda x, d: jax.jvp(grad_g, (x,), (d,))[1])(x, d)
     scale = float(jnp.abs(ref).max())
-    got = cloth.hessian_matvec(model, cloth.element_hessian(model, x), d)
+    got = jax.jit(lambda x, d: cloth.hessian_matvec(model, cloth.element_hessian(model, x), d))(x, d)
     np.testing.assert_allclose(got, ref, atol=1e-13 * scale)
 
-    hess_gn = cloth.element_hessian(model, x, exact_bending=False)
-    bend_ref = jax.jvp(lambda y: jax.grad(cloth.bending_energy, 1)(model, y), (x,), (d,))[1]
-    grad_theta = jax.jacrev(lambda y: cloth.dihedral_angles(model, y))(x)  # (H, n, 3)
+    gn_mv = jax.jit(lambda x, d: cloth.hessian_matvec(model, cloth.element_hessian(model, x, exact_bending=False), d))
+    bend_ref = jax.jit(lambda x, d: jax.jvp(lambda y: jax.grad(cloth.bending_energy, 1)(model, y), (x,), (d,))[1])(x, d)
+    grad_theta = jax.jit(jax.jacrev(lambda y: cloth.dihedral_angles(model, y)))(x)  # (H, n, 3)
     kw_ = model.k_bend * model.hinge_weight
     gn_ref = jnp.einsum("h,hia,h->ia", kw_, grad_theta,
                         jnp.einsum("hjb,jb->h", grad_theta, d))
-    np.testing.assert_allclose(cloth.hessian_matvec(model, hess_gn, d),
+    np.testing.assert_allclose(gn_mv(x, d),
                                ref - bend_ref + gn_ref, atol=1e-13 * scale)
 
     n = model.n_vertices
-    dense = jax.jacfwd(grad_g)(x).reshape(3 * n, 3 * n)
+    dense = jax.jit(jax.jacfwd(grad_g))(x).reshape(3 * n, 3 * n)
     free = np.asarray(cloth._free_mask(model, x.dtype))
     want = free / np.abs(np.diag(np.asarray(dense))).reshape(n, 3)
-    np.testing.assert_allclose(cloth._jacobi(model, cloth.element_hessian(model, x)), want,
+    np.testing.assert_allclose(jax.jit(lambda x: cloth._jacobi(model, cloth.element_hessian(model, x)))(x), want,
                                rtol=1e-12)
 
 

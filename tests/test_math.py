@@ -305,13 +305,14 @@ def test_corotated_polar_path_equals_svd_path(dim):
     def loss(F):
         return jnp.sum(W * mpm._corotated_tau(F, p))
 
+    fn = mpm._make_spectral_fn((mpm.Material.ELASTIC,), False)
+    tau_fn = jax.jit(lambda F: mpm._corotated_tau(F, p))
+    P_fn = jax.jit(lambda F: isotropic_map(fn, F, p)[:, 0])
     for Fx in (F, F_bad):
-        tau = mpm._corotated_tau(Fx, p)
-        fn = mpm._make_spectral_fn((mpm.Material.ELASTIC,), False)
-        P = isotropic_map(fn, Fx, p)[:, 0]
+        tau = tau_fn(Fx)
+        P = P_fn(Fx)
         ref = jnp.einsum("nij,nkj->nik", P, Fx)
         np.testing.assert_allclose(np.asarray(tau), np.asarray(ref), atol=1e-11)
-    g_fast = jax.grad(loss)(F)
-    g_ref = jax.grad(lambda F: jnp.sum(W * jnp.einsum(
-        "nij,nkj->nik", isotropic_map(mpm._make_spectral_fn((mpm.Material.ELASTIC,), False), F, p)[:, 0], F)))(F)
+    g_fast = jax.jit(jax.grad(loss))(F)
+    g_ref = jax.jit(jax.grad(lambda F: jnp.sum(W * jnp.einsum("nij,nkj->nik", isotropic_map(fn, F, p)[:, 0], F))))(F)
     np.testing.assert_allclose(np.asarray(g_fast), np.asarray(g_ref), atol=1e-9)

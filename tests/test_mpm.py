@@ -644,8 +644,9 @@ def test_hand_written_transfer_vjps_match_autodiff(dim):
         state = mpm.State(x=x, v=v, F=jnp.broadcast_to(jnp.eye(dim), C.shape), C=C)
         return jnp.sum(Wg * mpm.p2g(m, state, st, tau))
 
-    ga = jax.grad(p2g_loss, argnums=(0, 1, 2, 3))(xj, v, C, tau, "window")
-    gb = jax.grad(p2g_loss, argnums=(0, 1, 2, 3))(xj, v, C, tau, "scatter")
+    p2g_grad = jax.jit(jax.grad(p2g_loss, argnums=(0, 1, 2, 3)), static_argnums=4)
+    ga = p2g_grad(xj, v, C, tau, "window")
+    gb = p2g_grad(xj, v, C, tau, "scatter")
     for a, b in zip(ga, gb):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-10 * float(jnp.abs(b).max()))
 
@@ -669,10 +670,10 @@ def test_hand_written_transfer_vjps_match_autodiff(dim):
     def loss(fn):
         return lambda x, gv: jnp.sum(Wv * fn(x, gv)[0]) + jnp.sum(WC * fn(x, gv)[1])
 
-    for a, b in zip(g2p_new(xj, gv), g2p_ref(xj, gv)):
+    for a, b in zip(jax.jit(g2p_new)(xj, gv), jax.jit(g2p_ref)(xj, gv)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12 * float(jnp.abs(b).max()))
-    ga = jax.grad(loss(g2p_new), argnums=(0, 1))(xj, gv)
-    gb = jax.grad(loss(g2p_ref), argnums=(0, 1))(xj, gv)
+    ga = jax.jit(jax.grad(loss(g2p_new), argnums=(0, 1)))(xj, gv)
+    gb = jax.jit(jax.grad(loss(g2p_ref), argnums=(0, 1)))(xj, gv)
     for a, b in zip(ga, gb):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-10 * float(jnp.abs(b).max()))
 
