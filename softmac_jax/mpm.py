@@ -276,9 +276,14 @@ def stencil(model: Model, x: jax.Array) -> Stencil:
     return Stencil(base=base, fx=fx, weights=w)
 
 
+def _strides(n_grid) -> np.ndarray:
+    """Row-major strides (d,) of the flat node index."""
+    return np.cumprod((1,) + tuple(n_grid[::-1]))[:-1][::-1]
+
+
 def _node_terms(model: Model, st: Stencil):
     """Yield (flat node index (n,), weight (n,), x_i - x_p (n, d)) per offset."""
-    strides = np.cumprod((1,) + tuple(model.n_grid[::-1]))[:-1][::-1]
+    strides = _strides(model.n_grid)
     for off in _offsets(model.dim):
         off_a = np.asarray(off)
         w = st.weights[off[0], :, 0]
@@ -535,7 +540,7 @@ def p2g(model: Model, state: State, st: Stencil, tau: jax.Array, impulse: Option
 def _stencil_node_index(model: Model, st: Stencil) -> jax.Array:
     """(n, 3^d) int32 flat index of every stencil node (row-major offsets)."""
     d = model.dim
-    strides = np.cumprod((1,) + tuple(model.n_grid[::-1]))[:-1][::-1]
+    strides = _strides(model.n_grid)
     flat_base = jnp.sum(st.base * jnp.asarray(strides, jnp.int32), axis=-1)
     off = np.indices((3,) * d).reshape(d, -1).T @ strides
     return flat_base[:, None] + jnp.asarray(off, jnp.int32)[None, :]
@@ -568,7 +573,7 @@ def _expand(q4: jax.Array, A4: jax.Array, W: jax.Array) -> jax.Array:
 def _window_rows(g: jax.Array, n_grid: tuple, base: jax.Array):
     """Yield (offset o, rows g[base + o] (n, c)) for the 3^d stencil nodes of g (n_nodes, c)."""
     d = len(n_grid)
-    strides = np.cumprod((1,) + tuple(n_grid[::-1]))[:-1][::-1]
+    strides = _strides(n_grid)
     flat = jnp.sum(base * jnp.asarray(strides, jnp.int32), axis=-1)
     for off in _offsets(d):
         yield off, g[flat + int(np.dot(off, strides))]
@@ -633,26 +638,12 @@ def _p2g_values(model: Model, state: State, st: Stencil, tau: jax.Array, impulse
     q_p = m_p v_p - dx A_p fx_p, so that the 3^d (d + 1) values are cheap
     elementwise expressions of a few per-particle coefficients.
     """
-    d = model.dim
-    m = particle_mass(model)
-    scale = -model.dt * 4.0 / (model.dx * model.dx)
-    affine = (scale * model.particle_vol)[:, None, None] * tau + m[:, None, None] * state.C
-    mv = m[:, None] * state.v
-    if impulse is not None:
-        mv = mv + impulse
-    q = mv - model.dx * _esum(affine * st.fx[:, None, :], axis=-1)
     # Per-particle coefficients (n, d + 1) and (n, d + 1, d), the mass channel
-    # having q = m and no affine part.  They are materialised once (x / 1 with
-    # a runtime 1 is exact and XLA evaluates a reused division once) so that
-    # the expansion to 3^d (d + 1) values does not recompute the stress per value.
-    q4 = _materialize(jnp.concatenate([q, m[:, None]], axis=-1))
-    A4 = _materialize(jnp.concatenate([model.dx * affine, jnp.zeros_like(affine[:, :1])], axis=1))
-    W = _stencil_weights(st)[..., None]  # (n, 3, ..., 3, 1)
-    lead = (slice(None),) + (None,) * d
-    lin = q4[lead]
-    for k, Ok in enumerate(_offset_grids(d, q4.dtype)):
-        lin = lin + A4[lead + (slice(None), k)] * Ok[..., None]
-    return W * lin
+    # having q = m and no affine part, materialised once (x / 1 with a runtime 1
+    # is exact and XLA evaluates a reused division once) so that the expansion
+    # to 3^d (d + 1) values does not recompute the stress per value.
+    q4, A4 = _p2g_coefficients(model, state, st, tau, impulse)
+    return _expand(q4, A4, _stencil_weights(st))
 
 
 def _p2g_scatter(model: Model, state: State, st: Stencil, tau: jax.Array, impulse):
@@ -682,7 +673,7 @@ def _p2g_gather(model: Model, st: Stencil, rows: jax.Array) -> jax.Array:
     d = model.dim
     n = rows.shape[0]
     cap = GATHER_CELL_CAPACITY[d]
-    strides = np.cumprod((1,) + tuple(model.n_grid[::-1]))[:-1][::-1]
+    strides = _strides(model.n_grid)
     cell = jnp.sum(st.base * jnp.asarray(strides, jnp.int32), axis=-1)
     order = jnp.argsort(cell)
     cell_sorted = cell[order]
@@ -717,7 +708,7 @@ def sort_by_cell(model: Model, state: State):
       ``jnp.argsort(perm)`` undoes it).
     """
     st = stencil(model, state.x)
-    strides = np.cumprod((1,) + tuple(model.n_grid[::-1]))[:-1][::-1]
+    strides = _strides(model.n_grid)
     key = jnp.sum(st.base * jnp.asarray(strides, jnp.int32), axis=-1)
     perm = jnp.argsort(key, stable=True).astype(jnp.int32)
     state = jax.tree_util.tree_map(lambda a: a[perm], state)
