@@ -38,9 +38,10 @@ Time integration is backward Euler written as a minimisation (Martin et al. 2011
 over the free vertices, then ``v_{n+1} = (x_{n+1} − x_n)/h``.  The minimisation is a
 Newton method with at most ``n_newton`` iterations, each solving ``H dx = −∇g`` with at
 most ``n_cg`` Jacobi-preconditioned conjugate-gradient iterations.  ``H`` is assembled
-per element once per Newton iteration (exact 9×9 membrane blocks; the 12×12 bending
-blocks exact or, by default in the forward solve, their Gauss–Newton term
-``k_b w ∇θ∇θᵀ``, see :class:`SolverConfig`), so a CG product is a few fused kernels.
+once per Newton iteration from per-element blocks (exact 9×9 membrane blocks; the
+12×12 bending blocks exact or, by default in the forward solve, their Gauss–Newton
+term ``k_b w ∇θ∇θᵀ``, see :class:`SolverConfig`) into 3×3 vertex-pair blocks, so a CG
+product is one gather and one fused multiply-add loop.
 The residual ``∇g`` is always exact, so the approximation changes how fast Newton
 converges, not what it converges to.  Both loops are bounded.
 
@@ -535,16 +536,18 @@ def total_energy(model: ClothModel, state: ClothState) -> jax.Array:
 
 # -------------------------------------------------------------- assembled Hessian
 #
-# The Newton and adjoint linear systems use the Hessian of g assembled per element:
-# each triangle's 9×9 and each hinge's 12×12 block of ∂²E, exact (forward-mode
-# derivatives of the closed-form element gradients along the element's own 6 / 9 edge
-# coordinates, not a Gauss–Newton or PSD-projected approximation), computed once per
-# Newton iteration.  Blocks are stored structure-of-arrays, elements on the last axis,
-# and every small contraction is written as an unrolled sum: on XLA:CPU a reduction
-# over a short axis costs ~10× more than the same multiply-adds fused into one
-# elementwise loop.  A product H d is then two gathers of d, two fused multiply-add
-# loops and the per-vertex gather-sum of :func:`_incidence`.  The diagonal gives the
-# Jacobi preconditioner.
+# The Newton and adjoint linear systems use the Hessian of g assembled from per-element
+# blocks: each triangle's 9×9 (closed form) and each hinge's 12×12 block of ∂²E
+# (forward-mode derivatives of the closed-form hinge gradient along its 9 edge
+# coordinates), exact, not a Gauss–Newton or PSD-projected approximation, computed
+# once per Newton iteration.  Blocks are stored structure-of-arrays, elements on the
+# last axis, and every small contraction is written as an unrolled sum: on XLA:CPU a
+# reduction over a short axis costs ~10× more than the same multiply-adds fused into
+# one elementwise loop.  The solver then gathers them once into 3×3 blocks per pair of
+# vertices sharing an element (:func:`assemble_hessian`), so that a product H d is one
+# gather of d and one fused multiply-add loop (~4× cheaper than element-wise products
+# and a per-vertex gather-sum on the towel).  :func:`hessian_matvec` is the
+# element-wise product (a reference).  The diagonal gives the Jacobi preconditioner.
 
 
 class ElementHessian(NamedTuple):
@@ -581,6 +584,50 @@ def _local_jacobian(grad_fn, z):
     return jax.vmap(jvp)(eye)
 
 
+def _membrane_hessian(d1, d2, dm_inv, area, k):
+    """(9, 9, n_faces) closed-form ∂²E_m/∂(x0, x1, x2)² from edge vectors.
+
+    With f = (f1, f2) the columns of F, c = f1 × f2, d = |c|, s = sqrt(tr C + 2 d),
+    q = ∂(d²/2)/∂f = (f2 × c, c × f1), Q = ∂q/∂f and w = f + q/d, the Hessian in f is
+    ``k A [(1 − 1/s) I + w wᵀ/s³ + q qᵀ/(d³ s) − Q/(d s)]`` (the 1/d terms are dropped
+    on a collapsed triangle, d <= eps tr C, where c is round-off); it maps to the
+    corners through ∂f_α/∂x_a = G[a, α] I with G = (−1ᵀ Dm⁻¹; Dm⁻¹).  Written with
+    broadcasts over small leading axes (elements last), so that XLA emits a few
+    vectorised loops instead of one per entry."""
+    dt = dm_inv.dtype
+    e1, e2 = jnp.stack(d1), jnp.stack(d2)  # (3, F)
+    f1 = e1 * dm_inv[:, 0, 0] + e2 * dm_inv[:, 1, 0]
+    f2 = e1 * dm_inv[:, 0, 1] + e2 * dm_inv[:, 1, 1]
+    f11, f22, f12 = _dot(f1, f1), _dot(f2, f2), _dot(f1, f2)
+    tr = f11 + f22
+    c = jnp.stack(_cross(f1, f2))
+    d = _safe_sqrt(_dot(c, c))
+    inv_s = 1.0 / jnp.sqrt(tr + 2.0 * d)
+    # 1/d, dropped where d is at round-off level (c is then noise and q qᵀ/d³ would
+    # be ~1/eps); the gradient's a2 q term is bounded there.
+    big = d > jnp.finfo(dt).eps * tr
+    inv_d = jnp.where(big, 1.0 / jnp.where(big, d, 1.0), 0.0)
+    ka = k * area
+    q = jnp.concatenate([jnp.stack(_cross(f2, c)), jnp.stack(_cross(c, f1))])  # (6, F)
+    w = jnp.concatenate([f1, f2]) + q * inv_d
+    i3 = jnp.asarray(np.eye(3), dt)[:, :, None]
+    outer = lambda a, b: a[:, None] * b[None, :]  # noqa: E731
+    q12 = 2.0 * outer(f1, f2) - outer(f2, f1) - f12 * i3  # ∂q1/∂f2
+    dq = jnp.concatenate([
+        jnp.concatenate([f22 * i3 - outer(f2, f2), q12], 1),
+        jnp.concatenate([q12.transpose(1, 0, 2), f11 * i3 - outer(f1, f1)], 1)])
+    hf = (ka * (1.0 - inv_s) * jnp.asarray(np.eye(6), dt)[:, :, None]
+          + ka * inv_s ** 3 * outer(w, w) + ka * inv_d ** 3 * inv_s * outer(q, q)
+          - ka * inv_d * inv_s * dq).reshape(2, 3, 2, 3, -1)  # [α, i, β, j, face]
+    g12 = dm_inv.transpose(1, 2, 0)  # (corner 1..2, α, F)
+    g = jnp.concatenate([-(g12[:1] + g12[1:]), g12])  # (3 corners, 2, F)
+    # mem[b, j, a, i] = Σ_{α, β} G[a, α] G[b, β] hf[α, i, β, j]
+    mem = sum(g[:, be][:, None, None, None] * g[:, al][None, None, :, None]
+              * hf[al, :, be, :].transpose(1, 0, 2)[None, :, None, :]
+              for al in range(2) for be in range(2))
+    return mem.reshape(9, 9, -1)  # [column (b, j), row (a, i), face]
+
+
 def element_hessian(model: ClothModel, x: jax.Array, exact_bending: bool = True
                     ) -> ElementHessian:
     """Per-element Hessian of g at x.  The membrane part is exact; the bending part is
@@ -589,10 +636,7 @@ def element_hessian(model: ClothModel, x: jax.Array, exact_bending: bool = True
     sqrt(k w) ∇θ)."""
     mdl = model
     (d1, d2), bend = _edges(mdl, x)
-    g_mem = lambda z: _membrane_gradient(*z, mdl.tri_dm_inv, mdl.tri_area,  # noqa: E731
-                                         mdl.k_stretch)
-    jz = _local_jacobian(g_mem, (d1, d2))  # (6, 9, F); d1 = x1 − x0, d2 = x2 − x0
-    mem = jnp.concatenate([-(jz[:3] + jz[3:]), jz[:3], jz[3:]])
+    mem = _membrane_hessian(d1, d2, mdl.tri_dm_inv, mdl.tri_area, mdl.k_stretch)
     if bend is not None and not exact_bending:
         u = _bending_gradient(*bend, mdl.hinge_angle, mdl.hinge_weight, mdl.k_bend,
                               angle_scale=jnp.sqrt(mdl.k_bend * mdl.hinge_weight))
@@ -660,21 +704,91 @@ def hessian_matvec(model: ClothModel, hess: ElementHessian, d: jax.Array) -> jax
     return out
 
 
-def _jacobi(model: ClothModel, hess: ElementHessian) -> jax.Array:
+@functools.lru_cache(maxsize=32)
+def _block_structure(faces_t: tuple, hinges_t: tuple, n: int):
+    """Host tables of the vertex-block (ELL) layout of the assembled Hessian.
+
+    Returns (nbr, table, ranges):
+      nbr:    (K, n) column vertex of block slot k of row vertex i; slot 0 is i itself,
+              then the other vertices sharing an element with i by decreasing number
+              of shared elements; unused slots repeat i (their blocks are zero).
+      table:  (S, 3, 3, n) indices into the stacked element-Hessian values
+              [mem (9, 9, F), bend (12, 12, H), 0] of the contributions to entry
+              (row component c, column component j) of each block; padding points
+              at the final zero.
+      ranges: K (start, stop) row ranges of ``table`` summed into each slot.
+    """
+    f = np.asarray(faces_t, np.int64).reshape(-1, 3)
+    h = np.asarray(hinges_t, np.int64).reshape(-1, 4)
+    nf, nh = len(f), len(h)
+    contrib = {}  # (i, j) -> list of (offset, n_local, corner_i, corner_j, element)
+    for off, nl, elems in ((0, 9, f), (81 * nf, 12, h)):
+        for e, el in enumerate(elems):
+            for a, i in enumerate(el):
+                for b, j in enumerate(el):
+                    contrib.setdefault((int(i), int(j)), []).append((off, nl, a, b, e))
+    rows = [[] for _ in range(n)]
+    for (i, j), lst in contrib.items():
+        if i != j:
+            rows[i].append((-len(lst), j))
+    cols = [[i] + [j for _, j in sorted(r)] for i, r in enumerate(rows)]
+    K = max(len(c) for c in cols)
+    nbr = np.array([c + [c[0]] * (K - len(c)) for c in cols], np.int64).T  # (K, n)
+    counts = np.zeros((K, n), np.int64)
+    for i, c in enumerate(cols):
+        for k, j in enumerate(c):
+            counts[k, i] = len(contrib.get((i, j), ()))
+    depth = counts.max(axis=1)
+    starts = np.concatenate([[0], np.cumsum(depth)])
+    zero = 81 * nf + 144 * nh
+    table = np.full((int(starts[-1]), 3, 3, n), zero, np.int64)
+    for i, c in enumerate(cols):
+        for k, j in enumerate(c):
+            for m, (off, nl, a, b, e) in enumerate(contrib.get((i, j), ())):
+                for ci in range(3):
+                    for cj in range(3):
+                        # element value [column (b, cj), row (a, ci), e]
+                        q, o = 3 * b + cj, 3 * a + ci
+                        n_e = nf if nl == 9 else nh
+                        table[starts[k] + m, ci, cj, i] = off + (q * nl + o) * n_e + e
+    ranges = tuple((int(starts[k]), int(starts[k + 1])) for k in range(K))
+    return nbr.astype(np.int32), table.astype(np.int32), ranges
+
+
+def assemble_hessian(model: ClothModel, hess: ElementHessian) -> jax.Array:
+    """(3, 3, K, n_vertices) vertex blocks of the assembled Hessian of g:
+    ``blocks[c, j, k, i] = ∂²g / ∂x_{i,c} ∂x_{nbr[k, i], j}`` (:func:`_block_structure`),
+    a gather-sum of the element blocks done once per Newton iteration, so that a CG
+    product is one gather of d and one fused multiply-add loop."""
+    nbr, table, ranges = _block_structure(model.faces_t, model.hinges_t, model.n_vertices)
+    dtype = hess.mem.dtype
+    bend = hess.bend
+    if bend.ndim == 2:  # Gauss–Newton factor u: blocks u uᵀ
+        bend = bend[:, None] * bend[None, :]
+    vals = jnp.concatenate([hess.mem.reshape(-1), bend.reshape(-1), jnp.zeros((1,), dtype)])
+    g = _take(vals, table)  # (S, 3, 3, n)
+    slots = [sum(g[m] for m in range(a, b)) for a, b in ranges]  # K × (3, 3, n)
+    diag = hess.diag[:, 0] * jnp.asarray(np.eye(3), dtype)[:, :, None]
+    if model.ground:
+        nrm = np.asarray(model.ground_normal)
+        diag = diag + hess.ground[:, 0] * jnp.asarray(np.outer(nrm, nrm), dtype)[:, :, None]
+    slots[0] = slots[0] + diag
+    return jnp.stack(slots, axis=2)
+
+
+def block_matvec(model: ClothModel, blocks: jax.Array, d: jax.Array) -> jax.Array:
+    """(n_vertices, 3) H d from the vertex blocks of :func:`assemble_hessian`."""
+    nbr = _block_structure(model.faces_t, model.hinges_t, model.n_vertices)[0]
+    dg = _take(d, nbr)  # (K, n, 3)
+    return jnp.stack([sum(blocks[c, j, k] * dg[k, :, j] for k in range(nbr.shape[0])
+                          for j in range(3)) for c in range(3)], -1)
+
+
+def _jacobi(model: ClothModel, blocks: jax.Array) -> jax.Array:
     """(n_vertices, 3) inverse magnitudes of the Hessian's diagonal, 0 on prescribed
     rows: the Jacobi preconditioner.  (A 3×3 block-Jacobi preconditioner took more CG
     iterations on the towel and more Newton iterations on the tortilla.)"""
-    def corner_diag(hm, n_c):  # -> (n_c, E, 3)
-        if hm.ndim == 2:  # Gauss–Newton factor u: diagonal u²
-            return _rows_to_corners(hm * hm, n_c)
-        idx = np.arange(3 * n_c)
-        return _rows_to_corners(hm[idx, idx], n_c)
-
-    y_bend = corner_diag(hess.bend, 4) if hess.bend.shape[-1] else None
-    diag = _assemble(model, corner_diag(hess.mem, 3), y_bend) + hess.diag
-    if model.ground:
-        n = jnp.asarray(model.ground_normal, diag.dtype)
-        diag = diag + hess.ground * n * n
+    diag = jnp.stack([blocks[c, c, 0] for c in range(3)], -1)
     tiny = jnp.finfo(diag.dtype).tiny
     return _free_mask(model, diag.dtype) / jnp.maximum(jnp.abs(diag), tiny)
 
@@ -712,12 +826,23 @@ def _residual(x: jax.Array, p: _Inputs) -> jax.Array:
     return free * _grad_objective(x, p) + (1 - free) * (x - p.x_presc)
 
 
-def _linear_system(x, p, exact_bending=True):
-    """(matvec d -> H(x) d on all rows, Jacobi preconditioner r -> P r masked to the
-    free rows) at x, from the element Hessians (computed once here)."""
-    hess = element_hessian(p.model, x, exact_bending)
-    pinv = _jacobi(p.model, hess)
-    return lambda d: hessian_matvec(p.model, hess, d), lambda r: pinv * r
+def _element_hessian_where(pred, model, x, exact_bending):
+    """:func:`element_hessian` where ``pred``, zeros elsewhere, through a ``lax.cond``.
+    Besides skipping work, the cond materialises the element blocks, which XLA:CPU
+    would otherwise fuse into the assembly gather and recompute there per gathered
+    entry in scalar code (~20x slower)."""
+    f = lambda x: element_hessian(model, x, exact_bending)  # noqa: E731
+    zeros = lambda x: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype),  # noqa: E731
+                                   jax.eval_shape(f, x))
+    return jax.lax.cond(pred, f, zeros, x)
+
+
+def _linear_system(p, hess):
+    """(matvec d -> H d on all rows, Jacobi preconditioner r -> P r masked to the free
+    rows) from the element Hessians (assembled once here)."""
+    blocks = assemble_hessian(p.model, hess)
+    pinv = _jacobi(p.model, blocks)
+    return lambda d: block_matvec(p.model, blocks, d), lambda r: pinv * r
 
 
 def _accel_rms(r, p):
@@ -789,13 +914,15 @@ def _newton(p: _Inputs, x0: jax.Array, differentiable: bool):
         res = _accel_rms(r, p)
         done = (res <= cfg.tol) | (k >= cfg.n_newton)
 
-        def newton_step(x):
-            hvp, precond = _linear_system(x, p, not cfg.gauss_newton_bending)
+        hess = _element_hessian_where(~done, p.model, x, not cfg.gauss_newton_bending)
+
+        def newton_step(hess):
+            hvp, precond = _linear_system(p, hess)
             return _pcg(lambda d: free * hvp(d), -r, precond, cfg.n_cg,
                         cfg.cg_rtol, differentiable)
 
-        dx, it = jax.lax.cond(done, lambda x: (jnp.zeros_like(x), jnp.int32(0)),
-                              newton_step, x)
+        dx, it = jax.lax.cond(done, lambda _: (jnp.zeros_like(x), jnp.int32(0)),
+                              newton_step, hess)
         return x + dx, k + jnp.where(done, 0, 1), kcg + it, done, res
 
     init = (x0, jnp.int32(0), jnp.int32(0), jnp.array(False), jnp.zeros((), x0.dtype))
@@ -818,7 +945,8 @@ def _solve_implicit_bwd(res, cts):
     ct = cts[0]
     cfg = p.model.solver
     free = _free_mask(p.model, x.dtype)
-    hvp, precond = _linear_system(x, p)
+    hvp, precond = _linear_system(p, _element_hessian_where(jnp.any(ct != 0), p.model, x,
+                                                            True))
     lam_f = _pcg(lambda d: free * hvp(d), free * ct, precond,
                  cfg.n_cg_adjoint, cfg.adjoint_rtol, differentiable=False)[0]
     lam = lam_f + (1 - free) * (ct - hvp(lam_f))

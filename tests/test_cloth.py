@@ -343,7 +343,8 @@ def test_momentum_conserved_and_energy_not_growing_over_1000_steps():
 
 @pytest.mark.parametrize("case", ["plate_on_ground", "disc"])
 def test_assembled_hessian_matches_autodiff(case):
-    """Element-Hessian products equal jvp-of-grad HVPs of g to float64 round-off, the
+    """Element-Hessian products (closed-form membrane blocks) and the products of their
+    vertex-block assembly equal jvp-of-grad HVPs of g to float64 round-off, the
     Gauss–Newton bending variant equals membrane + k w ∇θ (∇θ · d), and the Jacobi
     preconditioner is 1/|diag H| on free rows."""
     if case == "plate_on_ground":  # some vertices below the ground: penalty active
@@ -362,6 +363,11 @@ def test_assembled_hessian_matches_autodiff(case):
     scale = float(jnp.abs(ref).max())
     got = jax.jit(lambda x, d: cloth.hessian_matvec(model, cloth.element_hessian(model, x), d))(x, d)
     np.testing.assert_allclose(got, ref, atol=1e-13 * scale)
+    # the vertex-block (ELL) assembly the solver uses: same products
+    blk_mv = jax.jit(lambda x, d, exact: cloth.block_matvec(
+        model, cloth.assemble_hessian(model, cloth.element_hessian(model, x, exact)), d),
+        static_argnums=2)
+    np.testing.assert_allclose(blk_mv(x, d, True), ref, atol=1e-13 * scale)
 
     gn_mv = jax.jit(lambda x, d: cloth.hessian_matvec(model, cloth.element_hessian(model, x, exact_bending=False), d))
     bend_ref = jax.jit(lambda x, d: jax.jvp(lambda y: jax.grad(cloth.bending_energy, 1)(model, y), (x,), (d,))[1])(x, d)
@@ -371,12 +377,15 @@ def test_assembled_hessian_matches_autodiff(case):
                         jnp.einsum("hjb,jb->h", grad_theta, d))
     np.testing.assert_allclose(gn_mv(x, d),
                                ref - bend_ref + gn_ref, atol=1e-13 * scale)
+    np.testing.assert_allclose(blk_mv(x, d, False),
+                               ref - bend_ref + gn_ref, atol=1e-13 * scale)
 
     n = model.n_vertices
     dense = jax.jit(jax.jacfwd(grad_g))(x).reshape(3 * n, 3 * n)
     free = np.asarray(cloth._free_mask(model, x.dtype))
     want = free / np.abs(np.diag(np.asarray(dense))).reshape(n, 3)
-    np.testing.assert_allclose(jax.jit(lambda x: cloth._jacobi(model, cloth.element_hessian(model, x)))(x), want,
+    np.testing.assert_allclose(jax.jit(lambda x: cloth._jacobi(
+        model, cloth.assemble_hessian(model, cloth.element_hessian(model, x))))(x), want,
                                rtol=1e-12)
 
 
