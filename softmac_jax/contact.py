@@ -61,10 +61,11 @@ from typing import Optional, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from softmac_jax import mpm
 from softmac_jax import sdf
-from softmac_jax.math import safe_div, safe_norm
+from softmac_jax.math import safe_div, safe_norm, sum_last
 from softmac_jax.types import pytree_dataclass, static_field
 
 #: Default forecast step of the mass-normalised descent.  The preconditioned
@@ -229,7 +230,7 @@ def grid_contact(model: mpm.Model, colliders, cstates, v, mass):
         s = _blend_s(col, d)
         active = has_mass & ((s > GRID_ACTIVE_S) | (d <= 0))
         v_rel = v - vc
-        vn = jnp.sum(v_rel * n, -1)
+        vn = sum_last(v_rel * n)
         vt = v_rel - jnp.minimum(vn, 0.0)[:, None] * n
         vt = _friction(vt, vn, jnp.asarray(col.friction, v.dtype))
         v_out = vc + (1.0 - s)[:, None] * v_rel + s[:, None] * vt
@@ -253,7 +254,7 @@ def particle_impulse(model: mpm.Model, state: mpm.State, colliders, cstates, con
         active = c < 0
         f_n = jnp.where(active, -k * m * c, 0.0)  # >= 0, along +n
         v_rel = v - vc
-        vn = jnp.sum(v_rel * n, -1)
+        vn = sum_last(v_rel * n)
         vt = v_rel - vn[:, None] * n
         vt_norm = safe_norm(vt)
         f_t_mag = jnp.minimum(jnp.asarray(col.friction, x.dtype) * f_n, m * vt_norm / dt)
@@ -280,7 +281,7 @@ def particle_targets(model: mpm.Model, x, v_init, colliders, cstates, bands=None
         d, n, vc = _frame(col, cs, x)
         inband = d <= jnp.asarray(col.d_hat, x.dtype) if bands is None else bands[c]
         v_rel = v - vc
-        vn = jnp.sum(v_rel * n, -1)
+        vn = sum_last(v_rel * n)
         vt = _friction(v_rel - vn[:, None] * n, vn, jnp.asarray(col.friction, x.dtype))
         v_out = vc + vt
         s = _blend_s(col, d)[:, None]
@@ -439,21 +440,25 @@ def _compact(mask: jax.Array, size: int) -> jax.Array:
     """(size,) int32 indices of the True entries of mask (n,) in order, padded with n.
 
     ``jnp.nonzero(mask, size=size)`` without XLA:CPU's slow cumsum (a reduce
-    window, ~160 us for 14k entries here): the prefix count is two small
-    triangular matmuls over 128-blocks, exact in float32 below 2^24 entries.
+    window, ~110 us for 14k entries here, nonzero ~300 us): the prefix count
+    is two small triangular matmuls over 64-blocks with constant triangles
+    (~20 us; 128-blocks ~30 us, 256 ~70 us), exact in float32 below 2^24
+    entries.
     """
     n = mask.shape[0]
     if n >= 2**24:
         pos = jnp.cumsum(mask.astype(jnp.int32)) - 1
     else:
-        m = 128
+        m = 64
         nb = -(-n // m)
         x = jnp.pad(mask.astype(jnp.float32), (0, nb * m - n)).reshape(nb, m)
-        inner = x @ jnp.triu(jnp.ones((m, m), jnp.float32))
-        off = inner[:, -1] @ jnp.triu(jnp.ones((nb, nb), jnp.float32), 1)
+        inner = x @ jnp.asarray(np.triu(np.ones((m, m), np.float32)))
+        off = inner[:, -1] @ jnp.asarray(np.triu(np.ones((nb, nb), np.float32), 1))
         pos = (inner + off[:, None]).reshape(-1)[:n].astype(jnp.int32) - 1
-    tgt = jnp.where(mask, pos, size)
-    return jnp.full((size,), n, jnp.int32).at[tgt].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
+    iota = jnp.arange(n, dtype=jnp.int32)
+    tgt = jnp.where(mask & (pos < size), pos, size + iota)  # dropped: out of range, all distinct
+    return jnp.full((size,), n, jnp.int32).at[tgt].set(iota, mode="drop",
+                                                       unique_indices=True)
 
 
 def forecast_contact(model: mpm.Model, state: mpm.State, st, v_hat, mass, colliders, cstates, config):

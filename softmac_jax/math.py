@@ -12,9 +12,28 @@ import jax
 import jax.numpy as jnp
 
 
+def sum_last(x: jax.Array, keepdims: bool = False) -> jax.Array:
+    """Sum over a short last axis (<= 4) as explicit adds, else ``jnp.sum``.
+
+    XLA:CPU ends a loop fusion at every reduce, so a 2- or 3-component
+    ``jnp.sum(.., -1)`` splits an elementwise chain (an SDF, a contact rule)
+    into many small kernels; written as adds it stays one fusion.
+    """
+    k = x.shape[-1]
+    if k > 4:
+        return jnp.sum(x, axis=-1, keepdims=keepdims)
+    out = x[..., 0]
+    for j in range(1, k):
+        out = out + x[..., j]
+    return out[..., None] if keepdims else out
+
+
 def safe_norm(x: jax.Array, axis: int = -1, keepdims: bool = False, eps: float = 0.0):
     """Euclidean norm with a zero (not NaN) gradient at x = 0."""
-    sq = jnp.sum(x * x, axis=axis, keepdims=True)
+    if axis in (-1, x.ndim - 1):
+        sq = sum_last(x * x, keepdims=True)
+    else:
+        sq = jnp.sum(x * x, axis=axis, keepdims=True)
     nz = sq > 0
     sq_safe = jnp.where(nz, sq, 1.0)
     n = jnp.where(nz, jnp.sqrt(sq_safe), 0.0) + eps

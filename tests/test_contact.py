@@ -158,6 +158,18 @@ def test_forecast_wrench_shares_split_between_colliders():
     assert float(jnp.linalg.norm(w[0, :2])) > 0 and float(jnp.linalg.norm(w[1, :2])) > 0
 
 
+@pytest.mark.parametrize("n,p,size", [(14300, 0.06, 3575), (1000, 0.5, 300), (64, 1.0, 64), (200, 0.0, 10)])
+def test_compact_equals_nonzero(n, p, size):
+    """The matmul-prefix band compaction equals numpy's nonzero, padded with n (and
+    truncated when more than ``size`` entries are set)."""
+    mask = np.random.default_rng(n).random(n) < p
+    got = np.asarray(jax.jit(lambda m: contact._compact(m, size))(jnp.asarray(mask)))
+    ref = np.full(size, n)
+    nz = np.nonzero(mask)[0][:size]
+    ref[: len(nz)] = nz
+    np.testing.assert_array_equal(got, ref)
+
+
 @pytest.mark.parametrize("n_col,capacity", [(1, 1.0), (2, 1.0), (1, 0.01)])  # 0.01: overflow -> fallback
 def test_band_buffer_equals_all_particle_forecast(n_col, capacity):
     model, s, cols, css = _momentum_scene()

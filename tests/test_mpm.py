@@ -702,6 +702,46 @@ def test_sort_by_cell_is_a_permutation_with_the_same_physics():
         np.testing.assert_allclose(np.asarray(a)[undo], np.asarray(b), rtol=0, atol=1e-12 * max(1.0, float(jnp.abs(b).max())))
 
 
+def _walls_reference(n_grid, bound, walls, mu, v):
+    """Per-node numpy reference of the domain walls: faces in the order x-, x+,
+    y-, (z-, z+); sticky zeroes the node, slip drops the outward normal
+    component, friction also scales the tangential one by max(0, 1 - mu |v_n| / |v_t|)."""
+    v = np.array(v, np.float64).reshape(tuple(n_grid) + (len(n_grid),))
+    for node in np.ndindex(*n_grid):
+        for f, kind in enumerate(walls):
+            k, side = divmod(f, 2)
+            if not (node[k] < bound if side == 0 else node[k] >= n_grid[k] - bound):
+                continue
+            u = v[node]
+            if kind == "sticky":
+                v[node] = 0.0
+                continue
+            vn = u[k]
+            if (vn < 0) if side == 0 else (vn > 0):
+                vt = u.copy()
+                vt[k] = 0.0
+                if kind == "friction":
+                    nt = np.linalg.norm(vt)
+                    vt *= max(0.0, 1.0 - mu * abs(vn) / nt) if nt > 0 else 1.0
+                v[node] = vt
+    return v.reshape(-1, len(n_grid))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_apply_walls_matches_per_node_reference(dim):
+    """The slab-wise walls equal a per-node loop over faces, for every wall kind
+    (edges and corners included, where several faces act in turn)."""
+    walls = ("slip", "friction", "sticky", "friction", "slip", "sticky")[: 2 * dim]
+    n_grid = 10 if dim == 2 else 8
+    x, vol = mpm.sample_box([0.4] * dim, [0.6] * dim, 1.0 / n_grid, 2)
+    model = mpm.make_model(dim=dim, n_grid=n_grid, dt=1e-4, materials=[dict(kind="elastic", E=1e3)], particle_x=x,
+                           particle_vol=vol, walls=list(walls), wall_friction=0.4, bound=2, dtype=jnp.float64)
+    v = np.random.default_rng(dim).normal(size=(model.n_nodes, dim))
+    got = jax.jit(lambda v: mpm.apply_walls(model, v))(jnp.asarray(v))
+    ref = _walls_reference(model.n_grid, model.bound, walls, 0.4, v)
+    np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-14, atol=1e-15)
+
+
 # ===========================================================================
 # Validation: every bad input raises a ValueError naming the field
 # ===========================================================================
