@@ -489,8 +489,8 @@ def _bending_gradient(e, a, b, rest_angle, weight, k, angle_scale=None):
     return g0, g1, g2, g3
 
 
-def elastic_gradient(model: ClothModel, x: jax.Array) -> jax.Array:
-    """(n_vertices, 3) ∂E/∂x of the elastic energy [N], assembled without scatters."""
+def _element_gradients(model: ClothModel, x: jax.Array):
+    """Per-corner element gradients ((3, F, 3) membrane, (4, H, 3) bending or None)."""
     (d1, d2), bend = _edges(model, x)
     vec = lambda c: jnp.stack(c, -1)  # noqa: E731
     g_mem = jnp.stack([vec(g) for g in _membrane_gradient(
@@ -499,7 +499,19 @@ def elastic_gradient(model: ClothModel, x: jax.Array) -> jax.Array:
     if bend is not None:
         g_bend = jnp.stack([vec(g) for g in _bending_gradient(
             *bend, model.hinge_angle, model.hinge_weight, model.k_bend)])
-    return _assemble(model, g_mem, g_bend)
+    return g_mem, g_bend
+
+
+def elastic_gradient(model: ClothModel, x: jax.Array) -> jax.Array:
+    """(n_vertices, 3) ∂E/∂x of the elastic energy [N], assembled without scatters.
+
+    The element gradients are computed under a ``lax.cond`` on ``x`` being finite (NaN
+    otherwise, as they would be): the cond materialises them, which XLA:CPU would
+    otherwise fuse into the assembly gather and recompute per gathered entry."""
+    f = lambda x: _element_gradients(model, x)  # noqa: E731
+    nan = lambda x: jax.tree.map(lambda a: jnp.full(a.shape, jnp.nan, a.dtype),  # noqa: E731
+                                 jax.eval_shape(f, x))
+    return _assemble(model, *jax.lax.cond(jnp.isfinite(x).all(), f, nan, x))
 
 
 def elastic_forces(model: ClothModel, x: jax.Array) -> jax.Array:
@@ -784,6 +796,22 @@ def block_matvec(model: ClothModel, blocks: jax.Array, d: jax.Array) -> jax.Arra
                           for j in range(3)) for c in range(3)], -1)
 
 
+def _element_diagonal(model: ClothModel, hess: ElementHessian) -> jax.Array:
+    """(n_vertices, 3) max(|diag H|, tiny) from the element blocks."""
+    def corner_diag(hm, n_c):  # -> (n_c, E, 3)
+        if hm.ndim == 2:  # Gauss–Newton factor u: diagonal u²
+            return _rows_to_corners(hm * hm, n_c)
+        idx = np.arange(3 * n_c)
+        return _rows_to_corners(hm[idx, idx], n_c)
+
+    y_bend = corner_diag(hess.bend, 4) if hess.bend.shape[-1] else None
+    diag = _assemble(model, corner_diag(hess.mem, 3), y_bend) + hess.diag
+    if model.ground:
+        n = jnp.asarray(model.ground_normal, diag.dtype)
+        diag = diag + hess.ground * n * n
+    return jnp.maximum(jnp.abs(diag), jnp.finfo(diag.dtype).tiny)
+
+
 def _jacobi(model: ClothModel, blocks: jax.Array) -> jax.Array:
     """(n_vertices, 3) inverse magnitudes of the Hessian's diagonal, 0 on prescribed
     rows: the Jacobi preconditioner.  (A 3×3 block-Jacobi preconditioner took more CG
@@ -837,9 +865,14 @@ def _element_hessian_where(pred, model, x, exact_bending):
     return jax.lax.cond(pred, f, zeros, x)
 
 
-def _linear_system(p, hess):
+def _linear_system(p, hess, assembled=True):
     """(matvec d -> H d on all rows, Jacobi preconditioner r -> P r masked to the free
-    rows) from the element Hessians (assembled once here)."""
+    rows) from the element Hessians: assembled once here into vertex blocks, or with
+    ``assembled=False`` applied element-wise (for the unrolled adjoint: reverse mode
+    through the assembly gather is a large scatter-add, ~4x slower there)."""
+    if not assembled:
+        pinv = _free_mask(p.model, hess.mem.dtype) / _element_diagonal(p.model, hess)
+        return lambda d: hessian_matvec(p.model, hess, d), lambda r: pinv * r
     blocks = assemble_hessian(p.model, hess)
     pinv = _jacobi(p.model, blocks)
     return lambda d: block_matvec(p.model, blocks, d), lambda r: pinv * r
@@ -917,7 +950,7 @@ def _newton(p: _Inputs, x0: jax.Array, differentiable: bool):
         hess = _element_hessian_where(~done, p.model, x, not cfg.gauss_newton_bending)
 
         def newton_step(hess):
-            hvp, precond = _linear_system(p, hess)
+            hvp, precond = _linear_system(p, hess, assembled=not differentiable)
             return _pcg(lambda d: free * hvp(d), -r, precond, cfg.n_cg,
                         cfg.cg_rtol, differentiable)
 
