@@ -720,66 +720,97 @@ def hessian_matvec(model: ClothModel, hess: ElementHessian, d: jax.Array) -> jax
 def _block_structure(faces_t: tuple, hinges_t: tuple, n: int):
     """Host tables of the vertex-block (ELL) layout of the assembled Hessian.
 
-    Returns (nbr, table, ranges):
-      nbr:    (K, n) column vertex of block slot k of row vertex i; slot 0 is i itself,
-              then the other vertices sharing an element with i by decreasing number
-              of shared elements; unused slots repeat i (their blocks are zero).
-      table:  (S, 3, 3, n) indices into the stacked element-Hessian values
-              [mem (9, 9, F), bend (12, 12, H), 0] of the contributions to entry
-              (row component c, column component j) of each block; padding points
-              at the final zero.
-      ranges: K (start, stop) row ranges of ``table`` summed into each slot.
+    Returns (nbr, (mem_table, mem_ranges), (bend_table, bend_rows_a, bend_rows_b,
+    bend_ranges)):
+      nbr:        (K, n) column vertex of block slot k of row vertex i; slot 0 is i
+                  itself, then the other vertices sharing an element with i by
+                  decreasing number of shared elements; unused slots repeat i (their
+                  blocks are zero).
+      mem_table:  (S_m, 3, 3, n) indices into [0, mem (9, 9, F).ravel()] of the
+                  membrane contributions to entry (row component c, column component
+                  j) of each block; padding points at the leading zero.
+      bend_table: (S_b, 3, 3, n) likewise into [0, mem, bend (12, 12, H).ravel()].
+      bend_rows_a, bend_rows_b: (S_b, n) rows 1 + 4 h + corner into [0, u (4 H, 3)]
+                  of the row / column corners' Gauss–Newton factors u of the same
+                  contributions (a block is Σ u_a u_bᵀ).
+      *_ranges:   K (start, stop) ranges of the table rows summed into each slot.
     """
     f = np.asarray(faces_t, np.int64).reshape(-1, 3)
     h = np.asarray(hinges_t, np.int64).reshape(-1, 4)
     nf, nh = len(f), len(h)
-    contrib = {}  # (i, j) -> list of (offset, n_local, corner_i, corner_j, element)
-    for off, nl, elems in ((0, 9, f), (81 * nf, 12, h)):
+    contrib = ({}, {})  # membrane, bending: (i, j) -> [(corner a, corner b, element)]
+    for cb, elems in zip(contrib, (f, h)):
         for e, el in enumerate(elems):
             for a, i in enumerate(el):
                 for b, j in enumerate(el):
-                    contrib.setdefault((int(i), int(j)), []).append((off, nl, a, b, e))
+                    cb.setdefault((int(i), int(j)), []).append((a, b, e))
+    count = lambda i, j: sum(len(cb.get((i, j), ())) for cb in contrib)  # noqa: E731
+    pairs = set(contrib[0]) | set(contrib[1])
     rows = [[] for _ in range(n)]
-    for (i, j), lst in contrib.items():
+    for i, j in pairs:
         if i != j:
-            rows[i].append((-len(lst), j))
+            rows[i].append((-count(i, j), j))
     cols = [[i] + [j for _, j in sorted(r)] for i, r in enumerate(rows)]
     K = max(len(c) for c in cols)
     nbr = np.array([c + [c[0]] * (K - len(c)) for c in cols], np.int64).T  # (K, n)
-    counts = np.zeros((K, n), np.int64)
-    for i, c in enumerate(cols):
-        for k, j in enumerate(c):
-            counts[k, i] = len(contrib.get((i, j), ()))
-    depth = counts.max(axis=1)
-    starts = np.concatenate([[0], np.cumsum(depth)])
-    zero = 81 * nf + 144 * nh
-    table = np.full((int(starts[-1]), 3, 3, n), zero, np.int64)
-    for i, c in enumerate(cols):
-        for k, j in enumerate(c):
-            for m, (off, nl, a, b, e) in enumerate(contrib.get((i, j), ())):
-                for ci in range(3):
-                    for cj in range(3):
-                        # element value [column (b, cj), row (a, ci), e]
-                        q, o = 3 * b + cj, 3 * a + ci
-                        n_e = nf if nl == 9 else nh
-                        table[starts[k] + m, ci, cj, i] = off + (q * nl + o) * n_e + e
-    ranges = tuple((int(starts[k]), int(starts[k + 1])) for k in range(K))
-    return nbr.astype(np.int32), table.astype(np.int32), ranges
+
+    def tables(cb, nl, n_e, off):
+        depth = np.zeros(K, np.int64)
+        for i, c in enumerate(cols):
+            for k, j in enumerate(c):
+                depth[k] = max(depth[k], len(cb.get((i, j), ())))
+        starts = np.concatenate([[0], np.cumsum(depth)])
+        table = np.zeros((int(starts[-1]), 3, 3, n), np.int64)
+        ra = np.zeros((int(starts[-1]), n), np.int64)
+        rb = np.zeros_like(ra)
+        for i, c in enumerate(cols):
+            for k, j in enumerate(c):
+                for m, (a, b, e) in enumerate(cb.get((i, j), ())):
+                    row = starts[k] + m
+                    ra[row, i], rb[row, i] = 1 + e * (nl // 3) + a, 1 + e * (nl // 3) + b
+                    for ci in range(3):
+                        for cj in range(3):
+                            # element value [column (b, cj), row (a, ci), e]
+                            table[row, ci, cj, i] = (1 + off + ((3 * b + cj) * nl + 3 * a + ci)
+                                                     * n_e + e)
+        ranges = tuple((int(starts[k]), int(starts[k + 1])) for k in range(K))
+        return table.astype(np.int32), ra.astype(np.int32), rb.astype(np.int32), ranges
+
+    tm, _, _, rm = tables(contrib[0], 9, nf, 0)
+    tb, ra, rb, rbr = tables(contrib[1], 12, nh, 81 * nf)
+    return nbr.astype(np.int32), (tm, rm), (tb, ra, rb, rbr)
 
 
 def assemble_hessian(model: ClothModel, hess: ElementHessian) -> jax.Array:
     """(3, 3, K, n_vertices) vertex blocks of the assembled Hessian of g:
     ``blocks[c, j, k, i] = ∂²g / ∂x_{i,c} ∂x_{nbr[k, i], j}`` (:func:`_block_structure`),
     a gather-sum of the element blocks done once per Newton iteration, so that a CG
-    product is one gather of d and one fused multiply-add loop."""
-    nbr, table, ranges = _block_structure(model.faces_t, model.hinges_t, model.n_vertices)
+    product is one gather of d and one fused multiply-add loop.  Gauss–Newton bending
+    blocks u_a u_bᵀ are formed from gathered rows of u (3 values per corner rather
+    than 9 gathered entries per block)."""
+    nbr, (tm, rm), (tb, ra, rb, rbr) = _block_structure(model.faces_t, model.hinges_t,
+                                                        model.n_vertices)
     dtype = hess.mem.dtype
-    bend = hess.bend
-    if bend.ndim == 2:  # Gauss–Newton factor u: blocks u uᵀ
-        bend = bend[:, None] * bend[None, :]
-    vals = jnp.concatenate([hess.mem.reshape(-1), bend.reshape(-1), jnp.zeros((1,), dtype)])
-    g = _take(vals, table)  # (S, 3, 3, n)
-    slots = [sum(g[m] for m in range(a, b)) for a, b in ranges]  # K × (3, 3, n)
+    n = model.n_vertices
+    zero = jnp.zeros((3, 3, n), dtype)
+    gn = hess.bend.ndim == 2
+    parts = [jnp.zeros((1,), dtype), hess.mem.reshape(-1)]
+    if not gn:
+        parts.append(hess.bend.reshape(-1))
+    vals = jnp.concatenate(parts)
+    gm = _take(vals, tm)  # (S_m, 3, 3, n)
+    slots = [sum((gm[m] for m in range(a, b)), zero) for a, b in rm]
+    if hess.bend.shape[-1] and gn:
+        u = jnp.concatenate([jnp.zeros((1, 3), dtype),
+                             hess.bend.reshape(4, 3, -1).transpose(2, 0, 1).reshape(-1, 3)])
+        ua, ub = _take(u, ra), _take(u, rb)  # (S_b, n, 3)
+        slots = [sl + jnp.stack([jnp.stack([sum((ua[m, :, c] * ub[m, :, j] for m in range(a, b)),
+                                                zero[0, 0]) for j in range(3)])
+                                 for c in range(3)])
+                 for sl, (a, b) in zip(slots, rbr)]
+    elif hess.bend.shape[-1]:
+        gb = _take(vals, tb)
+        slots = [sl + sum((gb[m] for m in range(a, b)), zero) for sl, (a, b) in zip(slots, rbr)]
     diag = hess.diag[:, 0] * jnp.asarray(np.eye(3), dtype)[:, :, None]
     if model.ground:
         nrm = np.asarray(model.ground_normal)
