@@ -97,7 +97,7 @@ class SolverConfig:
                 term k_b w ∇θ∇θᵀ of the bending Hessian (PSD, rank one per hinge:
                 cheaper to build and to apply; on the towel and tortilla benchmarks
                 it costs at most ~0.15 extra Newton iterations per step and saves
-                ~40 % of the step time).  The residual, hence the converged solution,
+                ~60 % of the step time).  The residual, hence the converged solution,
                 and the implicit adjoint (exact Hessian) are unaffected; the
                 unrolled adjoint differentiates the iterations as computed.
     """
