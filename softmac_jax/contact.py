@@ -97,7 +97,8 @@ class ContactConfig:
       reapply_walls: static, re-apply the domain walls after the correction
       diagnostics:   static, also return the eq. 4 objective before/after
       band_capacity: static, fraction of the particles the one-step forecast
-                     gathers into its band buffer (0: always all particles;
+                     gathers into its largest band buffer (smaller buffers
+                     halve it, ``band_buffer_sizes``; 0: always all particles;
                      more band particles fall back to all, same result)
       alpha:         () step size of the descent (FORECAST)
       stiffness:     () penalty stiffness per unit mass k [1/s^2] (PARTICLE)
@@ -402,10 +403,11 @@ def _forecast_band(model, state, st, v_hat, mass, colliders, cstates, config, ba
     idx_set = _compact(any_band, capacity)  # n: padding, dropped by sets
     valid = idx_set < n
     idx = jnp.minimum(idx_set, n - 1)  # padding gathers a real particle, masked below
-    sub = mpm.Stencil(base=st.base[idx], fx=st.fx[idx], weights=st.weights[:, idx])  # clamped gathers
     xb = x[idx]
+    sub = mpm.stencil(model, xb)  # recomputed from xb: same values as gathering st, fewer kernels
     v_init = interpolate(model, sub, v_hat)
-    bb = [b[idx] & valid for b in bands]
+    # with one collider every buffered particle is in its band
+    bb = [valid] if len(bands) == 1 else [b[idx] & valid for b in bands]
     v_tgt, changes, _ = particle_targets(model, xb, v_init, colliders, cstates, bands=bb)
     r = jnp.where(valid[:, None], v_init - v_tgt, 0.0)
     alpha = jnp.asarray(config.alpha, v_hat.dtype)
@@ -461,28 +463,54 @@ def _compact(mask: jax.Array, size: int) -> jax.Array:
                                                        unique_indices=True)
 
 
+#: The one-step forecast's band buffers: the largest holds ``band_capacity`` n
+#: particles, each smaller one half the next, down to BAND_MIN_BUFFER.
+BAND_TIERS = 4
+BAND_MIN_BUFFER = 256
+
+
+def band_buffer_sizes(n: int, band_capacity: float) -> tuple:
+    """Static band buffer sizes (ascending) of the one-step forecast for n particles."""
+    top = max(1, min(n, int(math.ceil(band_capacity * n))))
+    sizes = {top}
+    for k in range(1, BAND_TIERS):
+        size = int(math.ceil(top / 2**k))
+        if size >= BAND_MIN_BUFFER:
+            sizes.add(size)
+    return tuple(sorted(sizes))
+
+
 def forecast_contact(model: mpm.Model, state: mpm.State, st, v_hat, mass, colliders, cstates, config):
     """FORECAST model on the walled grid velocities v_hat; returns (v, wrenches, aux).
 
     With one descent step and ``config.band_capacity`` > 0 the forecast works
-    on the band particles only (gathered into a static buffer of
-    ceil(band_capacity n) entries); when more particles are in the band the
-    step falls back to the all-particle path (``lax.cond``), so the result
-    never depends on the capacity.
+    on the band particles only, gathered into the smallest static buffer that
+    holds them (``band_buffer_sizes``: up to BAND_TIERS sizes, halving from
+    ceil(band_capacity n)); the band work costs in proportion to the buffer.
+    When more particles are in the band than the largest buffer holds, the
+    step falls back to the all-particle path (``lax.switch``), so the result
+    never depends on the buffers.
     """
     one_step = config.solver == "descent" and config.iterations == 1
     if not (one_step and config.band_capacity > 0):
         return _forecast_full(model, state, st, v_hat, mass, colliders, cstates, config)
     n = state.x.shape[0]
-    capacity = max(1, min(n, int(math.ceil(config.band_capacity * n))))
+    sizes = band_buffer_sizes(n, config.band_capacity)
     bands, dists = _band_masks(colliders, cstates, state.x)
     any_band = jnp.any(jnp.stack(bands), 0)
-    band_fn = lambda: _forecast_band(model, state, st, v_hat, mass, colliders, cstates, config,  # noqa: E731
-                                     bands, any_band, dists, capacity)
-    if capacity >= n:
-        return band_fn()
-    full_fn = lambda: _forecast_full(model, state, st, v_hat, mass, colliders, cstates, config)  # noqa: E731
-    return jax.lax.cond(jnp.sum(any_band) <= capacity, band_fn, full_fn)
+
+    def band_fn(size):
+        return lambda: _forecast_band(model, state, st, v_hat, mass, colliders, cstates, config,
+                                      bands, any_band, dists, size)
+
+    branches = [band_fn(size) for size in sizes]
+    if sizes[-1] < n:
+        branches.append(lambda: _forecast_full(model, state, st, v_hat, mass, colliders, cstates, config))
+    if len(branches) == 1:
+        return branches[0]()
+    count = jnp.sum(any_band.astype(jnp.int32))
+    tier = jnp.sum((count > jnp.asarray(sizes, jnp.int32)).astype(jnp.int32))  # first buffer that fits
+    return jax.lax.switch(tier, [lambda _, b=b: b() for b in branches], None)
 
 
 # ---------------------------------------------------------------------------

@@ -170,6 +170,22 @@ def test_compact_equals_nonzero(n, p, size):
     np.testing.assert_array_equal(got, ref)
 
 
+@pytest.mark.parametrize("capacity", [1.0, 0.5, 0.25])
+def test_band_buffer_tiers_equal_all_particle_forecast(monkeypatch, capacity):
+    """With several band buffer sizes (down to 1/8 of the largest), whichever the
+    switch picks (or the all-particle fallback) gives the all-particle result."""
+    monkeypatch.setattr(contact, "BAND_MIN_BUFFER", 1)
+    model, s, cols, css = _momentum_scene()
+    n = model.n_particles
+    sizes = contact.band_buffer_sizes(n, capacity)
+    assert len(sizes) == 4
+    f = lambda cfg: jax.jit(lambda st: contact.step(model, st, cols[:1], css[:1], cfg))(s)  # noqa: E731
+    s_a, w_a, _ = f(contact.ContactConfig.create("forecast", band_capacity=0.0))
+    s_b, w_b, _ = f(contact.ContactConfig.create("forecast", band_capacity=capacity))
+    np.testing.assert_allclose(np.asarray(s_b.v), np.asarray(s_a.v), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(w_b), np.asarray(w_a), rtol=1e-12, atol=1e-9)
+
+
 @pytest.mark.parametrize("n_col,capacity", [(1, 1.0), (2, 1.0), (1, 0.01)])  # 0.01: overflow -> fallback
 def test_band_buffer_equals_all_particle_forecast(n_col, capacity):
     model, s, cols, css = _momentum_scene()
