@@ -489,7 +489,9 @@ def forecast_contact(model: mpm.Model, state: mpm.State, st, v_hat, mass, collid
     ceil(band_capacity n)); the band work costs in proportion to the buffer.
     When more particles are in the band than the largest buffer holds, the
     step falls back to the all-particle path (``lax.switch``), so the result
-    never depends on the buffers.
+    never depends on the buffers.  Under ``jax.vmap`` with a batched scene the
+    switch index is batched and every branch runs: there ``band_capacity=0``
+    (the all-particle path alone) is the cheaper choice.
     """
     one_step = config.solver == "descent" and config.iterations == 1
     if not (one_step and config.band_capacity > 0):

@@ -359,34 +359,39 @@ def test_assembled_hessian_matches_autodiff(case):
     p = cloth._Inputs(model, model.rest_x, zero, model.rest_x, zero)
     grad_g = lambda y: cloth._grad_objective(y, p)  # noqa: E731
     d = jnp.asarray(rng.standard_normal(x.shape))
-    ref = jax.jit(lambda x, d: jax.jvp(grad_g, (x,), (d,))[1])(x, d)
-    scale = float(jnp.abs(ref).max())
-    got = jax.jit(lambda x, d: cloth.hessian_matvec(model, cloth.element_hessian(model, x), d))(x, d)
-    np.testing.assert_allclose(got, ref, atol=1e-13 * scale)
-    # the vertex-block (ELL) assembly the solver uses: same products
-    blk_mv = jax.jit(lambda x, d, exact: cloth.block_matvec(
-        model, cloth.assemble_hessian(model, cloth.element_hessian(model, x, exact)), d),
-        static_argnums=2)
-    np.testing.assert_allclose(blk_mv(x, d, True), ref, atol=1e-13 * scale)
 
-    gn_mv = jax.jit(lambda x, d: cloth.hessian_matvec(model, cloth.element_hessian(model, x, exact_bending=False), d))
-    bend_ref = jax.jit(lambda x, d: jax.jvp(lambda y: jax.grad(cloth.bending_energy, 1)(model, y), (x,), (d,))[1])(x, d)
-    grad_theta = jax.jit(jax.jacrev(lambda y: cloth.dihedral_angles(model, y)))(x)  # (H, n, 3)
-    kw_ = model.k_bend * model.hinge_weight
-    gn_ref = jnp.einsum("h,hia,h->ia", kw_, grad_theta,
-                        jnp.einsum("hjb,jb->h", grad_theta, d))
-    np.testing.assert_allclose(gn_mv(x, d),
-                               ref - bend_ref + gn_ref, atol=1e-13 * scale)
-    np.testing.assert_allclose(blk_mv(x, d, False),
-                               ref - bend_ref + gn_ref, atol=1e-13 * scale)
+    @jax.jit
+    def products(x, d):  # one compilation for every product compared below
+        blk = lambda exact: cloth.block_matvec(  # noqa: E731
+            model, cloth.assemble_hessian(model, cloth.element_hessian(model, x, exact)), d)
+        grad_theta = jax.jacrev(lambda y: cloth.dihedral_angles(model, y))(x)  # (H, n, 3)
+        kw_ = model.k_bend * model.hinge_weight
+        return dict(
+            ref=jax.jvp(grad_g, (x,), (d,))[1],
+            elem=cloth.hessian_matvec(model, cloth.element_hessian(model, x), d),
+            blk_exact=blk(True), blk_gn=blk(False),
+            elem_gn=cloth.hessian_matvec(model, cloth.element_hessian(model, x, exact_bending=False), d),
+            bend_ref=jax.jvp(lambda y: jax.grad(cloth.bending_energy, 1)(model, y), (x,), (d,))[1],
+            gn_ref=jnp.einsum("h,hia,h->ia", kw_, grad_theta, jnp.einsum("hjb,jb->h", grad_theta, d)),
+            dense=jax.jacfwd(grad_g)(x),
+            jacobi=cloth._jacobi(model, cloth.assemble_hessian(model, cloth.element_hessian(model, x))),
+        )
+
+    r = products(x, d)
+    ref = r["ref"]
+    scale = float(jnp.abs(ref).max())
+    np.testing.assert_allclose(r["elem"], ref, atol=1e-13 * scale)
+    # the vertex-block (ELL) assembly the solver uses: same products
+    np.testing.assert_allclose(r["blk_exact"], ref, atol=1e-13 * scale)
+    gn_want = ref - r["bend_ref"] + r["gn_ref"]
+    np.testing.assert_allclose(r["elem_gn"], gn_want, atol=1e-13 * scale)
+    np.testing.assert_allclose(r["blk_gn"], gn_want, atol=1e-13 * scale)
 
     n = model.n_vertices
-    dense = jax.jit(jax.jacfwd(grad_g))(x).reshape(3 * n, 3 * n)
+    dense = r["dense"].reshape(3 * n, 3 * n)
     free = np.asarray(cloth._free_mask(model, x.dtype))
     want = free / np.abs(np.diag(np.asarray(dense))).reshape(n, 3)
-    np.testing.assert_allclose(jax.jit(lambda x: cloth._jacobi(
-        model, cloth.assemble_hessian(model, cloth.element_hessian(model, x))))(x), want,
-                               rtol=1e-12)
+    np.testing.assert_allclose(r["jacobi"], want, rtol=1e-12)
 
 
 # --------------------------------------------------- convergence and stress, float32

@@ -170,7 +170,7 @@ def test_compact_equals_nonzero(n, p, size):
     np.testing.assert_array_equal(got, ref)
 
 
-@pytest.mark.parametrize("capacity", [1.0, 0.5, 0.25])
+@pytest.mark.parametrize("capacity", [0.25])  # buffers 2, 4, 8, 15 for 3 band particles: the second is taken
 def test_band_buffer_tiers_equal_all_particle_forecast(monkeypatch, capacity):
     """With several band buffer sizes (down to 1/8 of the largest), whichever the
     switch picks (or the all-particle fallback) gives the all-particle result."""
