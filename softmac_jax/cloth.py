@@ -508,10 +508,18 @@ def elastic_gradient(model: ClothModel, x: jax.Array) -> jax.Array:
     The element gradients are computed under a ``lax.cond`` on ``x`` being finite (NaN
     otherwise, as they would be): the cond materialises them, which XLA:CPU would
     otherwise fuse into the assembly gather and recompute per gathered entry."""
-    f = lambda x: _element_gradients(model, x)  # noqa: E731
-    nan = lambda x: jax.tree.map(lambda a: jnp.full(a.shape, jnp.nan, a.dtype),  # noqa: E731
-                                 jax.eval_shape(f, x))
-    return _assemble(model, *jax.lax.cond(jnp.isfinite(x).all(), f, nan, x))
+    grads = _cond_or_fill(jnp.isfinite(x).all(), lambda x: _element_gradients(model, x), x,
+                          jnp.nan)
+    return _assemble(model, *grads)
+
+
+def _cond_or_fill(pred, f, x, fill):
+    """f(x) where ``pred``, else f's output shapes filled with ``fill``, through a
+    ``lax.cond``: the cond materialises f's outputs, which XLA:CPU would otherwise
+    fuse into a consuming gather and recompute per gathered entry."""
+    filled = lambda x: jax.tree.map(lambda a: jnp.full(a.shape, fill, a.dtype),  # noqa: E731
+                                    jax.eval_shape(f, x))
+    return jax.lax.cond(pred, f, filled, x)
 
 
 def elastic_forces(model: ClothModel, x: jax.Array) -> jax.Array:
@@ -890,10 +898,7 @@ def _element_hessian_where(pred, model, x, exact_bending):
     Besides skipping work, the cond materialises the element blocks, which XLA:CPU
     would otherwise fuse into the assembly gather and recompute there per gathered
     entry in scalar code (~20x slower)."""
-    f = lambda x: element_hessian(model, x, exact_bending)  # noqa: E731
-    zeros = lambda x: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype),  # noqa: E731
-                                   jax.eval_shape(f, x))
-    return jax.lax.cond(pred, f, zeros, x)
+    return _cond_or_fill(pred, lambda x: element_hessian(model, x, exact_bending), x, 0)
 
 
 def _linear_system(p, hess, assembled=True):

@@ -56,6 +56,7 @@ A scene with no colliders compiles no contact code (``step`` falls back to
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from typing import Optional, Sequence
 
@@ -501,18 +502,15 @@ def forecast_contact(model: mpm.Model, state: mpm.State, st, v_hat, mass, collid
     bands, dists = _band_masks(colliders, cstates, state.x)
     any_band = jnp.any(jnp.stack(bands), 0)
 
-    def band_fn(size):
-        return lambda: _forecast_band(model, state, st, v_hat, mass, colliders, cstates, config,
-                                      bands, any_band, dists, size)
-
-    branches = [band_fn(size) for size in sizes]
+    branches = [functools.partial(_forecast_band, model, state, st, v_hat, mass, colliders, cstates, config,
+                                  bands, any_band, dists, size) for size in sizes]
     if sizes[-1] < n:
-        branches.append(lambda: _forecast_full(model, state, st, v_hat, mass, colliders, cstates, config))
+        branches.append(functools.partial(_forecast_full, model, state, st, v_hat, mass, colliders, cstates, config))
     if len(branches) == 1:
         return branches[0]()
     count = jnp.sum(any_band.astype(jnp.int32))
     tier = jnp.sum((count > jnp.asarray(sizes, jnp.int32)).astype(jnp.int32))  # first buffer that fits
-    return jax.lax.switch(tier, [lambda _, b=b: b() for b in branches], None)
+    return jax.lax.switch(tier, branches)
 
 
 # ---------------------------------------------------------------------------
