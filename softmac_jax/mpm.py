@@ -840,9 +840,17 @@ def _window_g2p_bwd(n_grid, dx, res, cts):
     vbar, Cbar = cts
     s = 4.0 / dx
     # dL/dg_o = w_o (q + A o) with q = vbar - s Cbar fx, A = s Cbar: the P2G window pattern.
-    A = s * Cbar
-    q = vbar - _esum(A * fx[:, None, :], axis=-1)
-    gbar = _scatter_window(n_grid, _expand(q, A, W), base)
+    # Materialised: otherwise XLA:CPU recomputes q, A (and the upstream
+    # cotangent chain behind Cbar) for each of the 3^d d expanded values.
+    A = _materialize(s * Cbar)
+    q = _materialize(vbar - _esum(A * fx[:, None, :], axis=-1))
+    d = len(n_grid)
+    if d == 3:  # a 4-float row scatter measured ~1.8x faster than a 3-float one on XLA:CPU
+        q4 = jnp.concatenate([q, jnp.zeros_like(q[:, :1])], axis=-1)
+        A4 = jnp.concatenate([A, jnp.zeros_like(A[:, :1])], axis=1)
+        gbar = _scatter_window(n_grid, _expand(q4, A4, W), base)[:, :d]
+    else:
+        gbar = _scatter_window(n_grid, _expand(q, A, W), base)
     _, _, Wbar = _window_cotangents(n_grid, grid_v, q, A, W, base)
     fxbar = -_esum(A * v[:, :, None], axis=1)
     return gbar, Wbar, fxbar, None
