@@ -31,6 +31,7 @@ def environment() -> dict[str, Any]:
         jax=jax.__version__,
         jaxlib=jaxlib.__version__,
         device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+        n_devices=len(jax.devices()),
         cpu=cpu,
         n_cpu=os.cpu_count(),
         python=platform.python_version(),

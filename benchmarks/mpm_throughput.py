@@ -8,7 +8,10 @@ falling under gravity in [0, 1]^d with slip walls 3 nodes thick, dt = 1e-4 s:
 * ``3d_32``: 32^3 grid, 20^3 = 8,000 particles;
 * ``2d_128``: 128^2 grid, 122^2 = 14,884 particles.
 
-For every P2G formulation (``Model.p2g_mode``: window, scatter, segment_sum, fused, gather) it
+Models take ``mpm.make_model``'s default ``particle_shards`` (the particles split
+over the CPU devices ``import softmac_jax`` creates, for scenes of >= 8,192
+particles per device); the ``window/unsharded`` rows run the same model on one
+device (also ``scatter/unsharded``: the plain formulation as one would write it).  For every P2G formulation (``Model.p2g_mode``: window, scatter, segment_sum, fused, gather) it
 times the forward pass (a jitted ``mpm.rollout`` of ``FWD_STEPS`` substeps, best of a few runs)
 and, for the default formulation and the plain 27-scatter one, forward + backward of
 ``BWD_STEPS`` substeps (``jax.grad`` of the mean final y w.r.t. the initial velocities through
@@ -175,7 +178,8 @@ def main(argv=None) -> None:
                     continue
                 if dname == "float64" and mode not in ("window", "scatter"):
                     continue
-                row = dict(engine="jax", scene=scene, dtype=dname, p2g_mode=mode, n_particles=model.n_particles)
+                row = dict(engine="jax", scene=scene, dtype=dname, p2g_mode=mode, n_particles=model.n_particles,
+                           particle_shards=model.particle_shards)
                 row.update(forward(model, state, fwd_steps, repeat))
                 if mode in ("window", "scatter"):
                     row.update(forward_backward(model, state, bwd_steps, 1 if quick else 2))
@@ -183,6 +187,15 @@ def main(argv=None) -> None:
                     row.update(physics(model, state))
                 print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items() if not isinstance(v, list)})
                 rows.append(row)
+                if mode in ("window", "scatter") and model.particle_shards > 1:
+                    # The same on one device (mpm.Model.particle_shards = 1).
+                    m1 = model.replace(particle_shards=1)
+                    row = dict(engine="jax", scene=scene, dtype=dname, p2g_mode=f"{mode}/unsharded",
+                               n_particles=model.n_particles, particle_shards=1)
+                    row.update(forward(m1, state, fwd_steps, repeat))
+                    row.update(forward_backward(m1, state, bwd_steps, 1 if quick else 2))
+                    print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()})
+                    rows.append(row)
             if dname == "float32" and "window" in modes:
                 # Particle order: the lattice above is already cell-coherent; a random
                 # order (particles mixed by the flow) and the same after mpm.sort_by_cell.
@@ -220,7 +233,7 @@ def main(argv=None) -> None:
                 peers.append(res)
                 print({k: v for k, v in res.items() if k in ("engine", "scene", "fwd_particle_substeps_per_s", "fwd_bwd_100_s", "error")})
 
-    cols = ["engine", "scene", "dtype", "p2g_mode", "n_particles", "fwd_particle_substeps_per_s", "fwd_bwd_s",
+    cols = ["engine", "scene", "dtype", "p2g_mode", "particle_shards", "n_particles", "fwd_particle_substeps_per_s", "fwd_bwd_s",
             "fwd_bwd_steps", "fwd_loadavg", "note"]
     print_table(rows + peers, cols)
     ratios = []

@@ -23,5 +23,6 @@ Physics modules import only types/math/scan and each other downwards
 from softmac_jax import _xla_flags
 
 _xla_flags.apply()  # XLA:CPU options (see _xla_flags); before any backend is created
+_xla_flags.apply_cpu_devices()  # CPU devices for mpm particle sharding (see _xla_flags)
 
 __version__ = "0.1.0"

@@ -113,6 +113,18 @@ LIQUID_J_MIN = 1e-3
 POLAR_DET_MIN = 0.05
 POLAR_CHANGE_TOL = {32: 3e-4, 64: 1e-7}
 P2G_MODES = ("window", "scatter", "segment_sum", "fused", "gather")
+# Particle sharding (``Model.particle_shards``): with k > 1, ``step`` splits the
+# particles over k local devices (shard_map): each device runs the particle
+# stages on its n/k particles and scatters them into its own copy of the grid;
+# the grids are summed (psum) and every device updates the whole grid.  On
+# XLA:CPU this is the way to use several cores: its intra-op threading of the
+# single-device step gained nothing on the 2-core machine here (32 ms per 3D
+# 64^3 / 64k substep on one core vs 35 ms on two), while two CPU devices ran
+# the same substep 1.36x faster.  The automatic choice shards only scenes of
+# at least SHARD_MIN_PARTICLES per device (the psum of the whole grid and the
+# per-substep device rendezvous cost more than they save on small scenes).
+SHARD_AXIS = "particles"
+SHARD_MIN_PARTICLES = 8192
 # Particles per cell the "gather" P2G can hold (2 per cell per axis at rest);
 # a fuller cell makes that P2G return NaN rather than drop mass silently.
 GATHER_CELL_CAPACITY = {2: 16, 3: 32}
@@ -162,6 +174,9 @@ class Model:
                       n 3^d stencil rows; "gather": every node gathers from a
                       cell-sorted particle list (static capacity per cell,
                       ``GATHER_CELL_CAPACITY``)
+      particle_shards: static, number k of local devices ``step`` splits the
+                      particles over (1: no sharding; n must be a multiple of
+                      k); see ``default_particle_shards``
       dt:             () substep [s]
       gravity:        (d,) [m/s^2]
       wall_friction:  () Coulomb coefficient of FRICTION walls
@@ -181,6 +196,7 @@ class Model:
     n_groups: int = static_field()
     empty_mass_ratio: Optional[float] = static_field(default=None)
     p2g_mode: str = static_field(default="window")
+    particle_shards: int = static_field(default=1)
     dt: jax.Array = None
     gravity: jax.Array = None
     wall_friction: jax.Array = None
@@ -297,17 +313,25 @@ def _node_terms(model: Model, st: Stencil):
 def _stencil_weights(st: Stencil) -> jax.Array:
     """(n, 3, ..., 3) tensor-product weights w_ip over the 3^d stencil.
 
-    Materialised (contiguous, computed once): its consumers, the P2G values
-    and the G2P sums, otherwise recompute the products from the strided
-    (3, n, d) layout for every one of their elements.
+    Computed from the particle-major fx (n, d), not from ``st.weights``
+    (3, n, d), whose layout cost XLA:CPU transposes in this product and its
+    cotangent (3D 64^3 / 64k, same process: forward -8 %, forward+backward
+    -5 %), and materialised (computed once): its consumers, the P2G values and
+    the G2P sums, otherwise recompute the products for each of their elements.
     """
-    w = st.weights
-    d = w.shape[-1]
+    fx = st.fx
+    d = fx.shape[-1]
     W = None
     for k in range(d):
-        wk = jnp.moveaxis(w[:, :, k], 0, -1).reshape((-1,) + (1,) * k + (3,) + (1,) * (d - 1 - k))
-        W = wk if W is None else W * wk
+        f = fx[:, k : k + 1]
+        wk = jnp.concatenate([0.5 * (1.5 - f) ** 2, 0.75 - (f - 1.0) ** 2, 0.5 * (f - 0.5) ** 2], axis=-1)
+        W = _bcast_axis(wk, k, d) if W is None else W * _bcast_axis(wk, k, d)
     return _materialize(W)
+
+
+def _bcast_axis(wk: jax.Array, k: int, d: int) -> jax.Array:
+    """(n, 3) -> (n, 1, .., 3, .., 1) with the 3 at stencil axis k."""
+    return wk.reshape((-1,) + (1,) * k + (3,) + (1,) * (d - 1 - k))
 
 
 def _offset_grids(d: int, dtype):
@@ -886,11 +910,61 @@ def step(model: Model, state: State, action: Optional[jax.Array] = None) -> Stat
       action: optional (n_groups, d) force [N] on every particle of each
         control group (added as the impulse f dt in P2G).
     """
+    if model.particle_shards > 1:
+        return _sharded_step(model, state, action)
+    return _particle_step(model, state, action)
+
+
+def _particle_step(model: Model, state: State, action, axis_name: Optional[str] = None) -> State:
     st = stencil(model, state.x)
     F_new, tau = constitutive(model, state.F, state.C)
     grid = p2g(model, state, st, tau, action_impulse(model, state, action))
+    if axis_name is not None:
+        grid = jax.lax.psum(grid, axis_name)
     grid_v = grid_velocity(model, grid)
     return g2p(model, state, st, grid_v, F_new)
+
+
+def _shard_devices(k: int):
+    devices = jax.local_devices()
+    if k > len(devices):
+        raise ValueError(f"particle_shards: {k} shards but only {len(devices)} local devices ({devices[0].platform})")
+    return devices[:k]
+
+
+def _sharded_step(model: Model, state: State, action) -> State:
+    """``step`` with the particles split over ``model.particle_shards`` devices."""
+    from jax.sharding import Mesh, PartitionSpec
+
+    k = model.particle_shards
+    if model.n_particles % k:
+        raise ValueError(f"particle_shards: {model.n_particles} particles do not split into {k} equal shards")
+    mesh = Mesh(np.asarray(_shard_devices(k)), (SHARD_AXIS,))
+    part, rep = PartitionSpec(SHARD_AXIS), PartitionSpec()
+    model_spec = jax.tree_util.tree_map(lambda _: rep, model).replace(
+        particle_material=part, particle_vol=part, particle_group=part)
+    state_spec = jax.tree_util.tree_map(lambda _: part, state)
+    local = partial(_particle_step, axis_name=SHARD_AXIS)
+    if action is None:
+        f = jax.shard_map(lambda m, s: local(m, s, None), mesh=mesh, in_specs=(model_spec, state_spec),
+                          out_specs=state_spec, check_vma=False)
+        return f(model, state)
+    f = jax.shard_map(local, mesh=mesh, in_specs=(model_spec, state_spec, rep), out_specs=state_spec,
+                      check_vma=False)
+    return f(model, state, jnp.asarray(action, state.x.dtype))
+
+
+def default_particle_shards(n_particles: int) -> int:
+    """Shards ``make_model`` picks by default: the local CPU devices (see
+    ``softmac_jax._xla_flags``), if n splits evenly into shards of at least
+    ``SHARD_MIN_PARTICLES``; 1 on a GPU or a single device."""
+    devices = jax.local_devices()
+    k = len(devices)
+    if k < 2 or devices[0].platform != "cpu":
+        return 1
+    while k > 1 and (n_particles % k or n_particles // k < SHARD_MIN_PARTICLES):
+        k -= 1
+    return k
 
 
 def rollout(
@@ -1051,6 +1125,7 @@ def make_model(
     cfl_limit: float = 0.5,
     on_cfl: str = "error",
     dtype=None,
+    particle_shards: Optional[int] = None,
 ) -> Model:
     """Build and validate a ``Model`` on the host.
 
@@ -1079,6 +1154,10 @@ def make_model(
         |v| dt / dx for the initial velocities.
       on_cfl: "error" (default) or "warn" when the bound is exceeded.
       dtype: float dtype of the dynamic leaves (default: JAX's default float).
+      particle_shards: local devices ``step`` splits the particles over
+        (default ``default_particle_shards(n)``: the CPU devices for scenes of
+        >= SHARD_MIN_PARTICLES per device, else 1).  Results agree with
+        particle_shards=1 up to the round-off of the grid sum's order.
 
     Raises:
       ValueError naming the offending field.
@@ -1198,6 +1277,15 @@ def make_model(
     gravity = np.asarray(gravity, float)
     if gravity.shape != (dim,):
         raise ValueError(f"gravity: expected shape ({dim},), got {gravity.shape}")
+    n = x.shape[0]
+    if particle_shards is None:
+        particle_shards = default_particle_shards(n)
+    elif isinstance(particle_shards, bool) or not isinstance(particle_shards, (int, np.integer)) or particle_shards < 1:
+        raise ValueError(f"particle_shards: must be an int >= 1, got {particle_shards!r}")
+    elif n % particle_shards:
+        raise ValueError(f"particle_shards: {n} particles do not split into {particle_shards} equal shards")
+    else:
+        _shard_devices(int(particle_shards))
     arr = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     return Model(
         dim=dim,
@@ -1215,6 +1303,7 @@ def make_model(
         particle_material=jnp.asarray(mat, jnp.int32),
         particle_vol=arr(vol),
         particle_group=jnp.asarray(grp, jnp.int32),
+        particle_shards=int(particle_shards),
     )
 
 

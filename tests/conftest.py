@@ -3,11 +3,15 @@
 64-bit types are enabled for the whole suite so that gradient tests can compare
 against central finite differences in float64.  Library code never hard-codes a
 dtype: float32 tests build float32 inputs explicitly and assert float32 outputs.
+
+Two CPU devices, as ``import softmac_jax`` asks for on a machine with >= 2
+cores (softmac_jax/_xla_flags.py), so that the MPM particle sharding is tested
+(tests/test_mpm_shard.py) whatever the core count.
 """
 
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
 import jax  # noqa: E402
 
