@@ -3,6 +3,7 @@
 All scenes are tiny 2D ones in float64 (conftest enables x64).
 """
 
+import functools
 import math
 
 import jax
@@ -44,37 +45,75 @@ BOX_POS = np.array([0.47, 0.20])
 BOX_ANGLE = 0.15
 BOX_V = np.array([0.3, 0.4])
 BOX_W = 0.7
+BOX_HALF = np.array([0.12, 0.115])
+# The making-and-breaking sweep: an unrotated box (half height 0.1) rising at
+# 0.5 m/s, its top from 3 cells below the block to 2 cells inside.
+SWEEP_HALF = np.array([0.12, 0.1])
+SWEEP_PY = np.linspace(0.12, 0.23, 45)
 
 
-def _grad_setup(kind):
-    model, x = _block_model()
-    rng = np.random.default_rng(0)
-    v0 = np.tile([0.2, -1.0], (x.shape[0], 1))
-    dv0 = rng.normal(size=x.shape)
-    wts = rng.normal(size=x.shape)
-    col = sdf.Collider.create(sdf.box([0.12, 0.115]), friction=0.4)
-    cfg = contact.ContactConfig.create(kind, stiffness=3e4)
+def _scene_loss(theta, v_base, dv0, half, wx, wv, ww, model, x, cfg):
+    """Linear functional of the state (and the last wrench) after N_GRAD_STEPS
+    contact substeps.  theta = (position (2,), angle, velocity (2,), angular
+    velocity, particle-velocity scale along dv0)."""
+    col = sdf.Collider.create(sdf.box(half), friction=0.4)
+    cs = sdf.ColliderState.create(theta[0:2], theta[2:3], theta[3:5], theta[5:6])
+    s = mpm.init_state(model, x, v_base + theta[6] * dv0)
+    for _ in range(N_GRAD_STEPS):
+        s, w, _ = contact.step(model, s, (col,), (cs,), cfg)
+        cs = sdf.advance(cs, model.dt)
+    return jnp.sum(s.x * wx) + jnp.sum(s.v * wv) + jnp.sum(w * ww)
 
-    def loss(theta):
-        cs = sdf.ColliderState.create(theta[0:2], theta[2:3], theta[3:5], theta[5:6])
-        s = mpm.init_state(model, jnp.asarray(x), jnp.asarray(v0) + theta[6] * jnp.asarray(dv0))
-        for _ in range(N_GRAD_STEPS):
-            s, _, _ = contact.step(model, s, (col,), (cs,), cfg)
-            cs = sdf.advance(cs, model.dt)
-        return jnp.sum(s.x * wts) + 0.1 * jnp.sum(s.v * wts)
 
-    theta = jnp.asarray(np.concatenate([BOX_POS, [BOX_ANGLE], BOX_V, [BOX_W], [0.0]]))
-    return jax.jit(loss), jax.jit(jax.grad(loss)), theta, (model, x, v0, col, cfg)
+# One compilation per contact model: value and gradient of _scene_loss for a
+# batch of scenes (the finite-difference points and the sweep together).  Under
+# vmap the forecast's band-buffer switch runs both of its branches and selects.
+_scene_value_and_grad = jax.jit(
+    jax.vmap(jax.value_and_grad(_scene_loss), in_axes=(0, 0, 0, 0, 0, 0, 0, None, None, None)))
 
 
 @pytest.fixture(scope="module", params=MODELS)
 def grad_case(request):
-    return request.param, _grad_setup(request.param)
+    """For one contact model: the gradient at theta and the loss at theta +- FD_STEP e_i
+    (the finite-difference scene), and the gradients along the sweep."""
+    kind = request.param
+    model, x = _block_model()
+    n = x.shape[0]
+    rng = np.random.default_rng(0)
+    v0 = np.tile([0.2, -1.0], (n, 1))
+    dv0 = rng.normal(size=x.shape)
+    wts = rng.normal(size=x.shape)
+    cfg = contact.ContactConfig.create(kind, stiffness=3e4)
+    theta = np.concatenate([BOX_POS, [BOX_ANGLE], BOX_V, [BOX_W], [0.0]])
+    n_th = theta.size
+    thetas = np.concatenate([theta[None], theta + FD_STEP * np.eye(n_th), theta - FD_STEP * np.eye(n_th)])
+    n_fd = len(thetas)
+    sweep = np.zeros((len(SWEEP_PY), n_th))
+    sweep[:, 0], sweep[:, 1], sweep[:, 4], sweep[:, 6] = 0.47, SWEEP_PY, 0.5, -1.0
+
+    def rows(a, k):
+        return np.broadcast_to(a, (k,) + np.shape(a))
+
+    batch = (
+        np.concatenate([thetas, sweep]),
+        np.concatenate([rows(v0, n_fd), rows(np.zeros_like(v0), len(sweep))]),
+        np.concatenate([rows(dv0, n_fd), rows(np.tile([0.0, 1.0], (n, 1)), len(sweep))]),
+        np.concatenate([rows(BOX_HALF, n_fd), rows(SWEEP_HALF, len(sweep))]),
+        np.concatenate([rows(wts, n_fd), rows(np.tile([0.0, 1.0], (n, 1)), len(sweep))]),
+        np.concatenate([rows(0.1 * wts, n_fd), rows(np.zeros_like(wts), len(sweep))]),
+        np.concatenate([rows(np.zeros((1, 3)), n_fd), rows(np.ones((1, 3)), len(sweep))]),
+    )
+    val, g = _scene_value_and_grad(*map(jnp.asarray, batch), model, jnp.asarray(x), cfg)
+    val, g = np.asarray(val), np.asarray(g)
+    fd = (val[1:1 + n_th] - val[1 + n_th:n_fd]) / (2 * FD_STEP)
+    col = sdf.Collider.create(sdf.box(BOX_HALF), friction=0.4)
+    return kind, dict(theta=theta, grad=g[0], fd=fd, sweep_grad=g[n_fd:], model=model, x=x, col=col)
 
 
 def test_scene_is_in_contact(grad_case):
     """Sanity: the gradient scene really touches the box (some band particles)."""
-    kind, (_, _, theta, (model, x, v0, col, cfg)) = grad_case
+    kind, case = grad_case
+    theta, x, col = case["theta"], case["x"], case["col"]
     cs = sdf.ColliderState.create(theta[0:2], theta[2:3], theta[3:5], theta[5:6])
     d, _ = sdf.collider_sdf(col, cs, jnp.asarray(x))
     n_band = int(jnp.sum(d < col.d_hat))
@@ -84,35 +123,20 @@ def test_scene_is_in_contact(grad_case):
 @pytest.mark.parametrize("name,index", [("position_x", 0), ("position_y", 1), ("angle", 2), ("velocity_x", 3),
                                         ("velocity_y", 4), ("angular_velocity", 5), ("particle_v0", 6)])
 def test_gradient_matches_finite_differences(grad_case, name, index):
-    kind, (loss, grad, theta, _) = grad_case
-    g = grad(theta)
-    e = jnp.zeros_like(theta).at[index].set(1.0)
-    fd = (loss(theta + FD_STEP * e) - loss(theta - FD_STEP * e)) / (2 * FD_STEP)
-    assert np.isfinite(float(g[index]))
-    np.testing.assert_allclose(float(g[index]), float(fd), rtol=GRAD_RTOL, atol=GRAD_RTOL * float(jnp.abs(g).max()),
+    kind, case = grad_case
+    g, fd = case["grad"], case["fd"]
+    assert np.isfinite(g[index])
+    np.testing.assert_allclose(g[index], fd[index], rtol=GRAD_RTOL, atol=GRAD_RTOL * np.abs(g).max(),
                                err_msg=f"{kind} d loss / d {name}")
 
 
-@pytest.mark.parametrize("kind", MODELS)
-def test_gradient_finite_across_contact_making_and_breaking(kind):
-    """Sweep the box from far below to deep under the block: every gradient is finite."""
-    model, x = _block_model()
-    col = sdf.Collider.create(sdf.box([0.12, 0.1]), friction=0.4)
-    cfg = contact.ContactConfig.create(kind, stiffness=3e4)
-
-    def loss(py, v0y):
-        cs = sdf.ColliderState.create(jnp.stack([0.47, py]), jnp.zeros(1), jnp.array([0.0, 0.5]))
-        s = mpm.init_state(model, jnp.asarray(x), jnp.zeros_like(jnp.asarray(x)).at[:, 1].set(v0y))
-        for _ in range(3):
-            s, w, _ = contact.step(model, s, (col,), (cs,), cfg)
-            cs = sdf.advance(cs, model.dt)
-        return jnp.sum(s.x[:, 1]) + jnp.sum(w)
-
-    g = jax.jit(jax.vmap(jax.grad(loss, argnums=(0, 1)), in_axes=(0, None)))
-    pys = jnp.linspace(0.12, 0.23, 45)  # box top from 3 cells below the block to 2 cells inside
-    gp, gv = g(pys, -1.0)
-    assert bool(jnp.all(jnp.isfinite(gp)) and jnp.all(jnp.isfinite(gv)))
-    assert float(jnp.max(jnp.abs(gp))) > 0  # contact did happen somewhere in the sweep
+def test_gradient_finite_across_contact_making_and_breaking(grad_case):
+    """Sweep the box from far below to deep under the block: every gradient (w.r.t.
+    the box height and the particles' initial vertical velocity) is finite."""
+    kind, case = grad_case
+    gp, gv = case["sweep_grad"][:, 1], case["sweep_grad"][:, 6]
+    assert np.all(np.isfinite(gp)) and np.all(np.isfinite(gv)), kind
+    assert np.max(np.abs(gp)) > 0  # contact did happen somewhere in the sweep
 
 
 # ---------------------------------------------------------------------------
@@ -120,12 +144,18 @@ def test_gradient_finite_across_contact_making_and_breaking(kind):
 # ---------------------------------------------------------------------------
 
 
+# One contact substep, compiled once per (colliders, config statics) and shared
+# by the momentum-balance and band-buffer tests.
+_step = jax.jit(contact.step)
+
+
+@functools.lru_cache(maxsize=None)
 def _momentum_scene():
     model, x = _block_model(gravity=(0.0, 0.0), lo=(0.35, 0.35), hi=(0.65, 0.55))
     rng = np.random.default_rng(1)
     v = rng.normal(scale=0.5, size=x.shape) + np.array([0.0, -1.0])
     s = mpm.init_state(model, jnp.asarray(x), jnp.asarray(v))
-    s = mpm.step(model, s)  # non-zero C and stress
+    s = jax.jit(mpm.step)(model, s)  # non-zero C and stress
     cols = (sdf.Collider.create(sdf.sphere(0.1, dim=2), friction=0.3),
             sdf.Collider.create(sdf.box([0.08, 0.08]), friction=0.5))
     css = (sdf.ColliderState.create([0.42, 0.27], [0.0], [0.2, 0.5], [1.0]),
@@ -139,7 +169,7 @@ def test_reaction_balances_particle_momentum(kind, n_col):
     model, s, cols, css = _momentum_scene()
     cols, css = cols[:n_col], css[:n_col]
     cfg = contact.ContactConfig.create(kind, stiffness=5e4)
-    s1, w, _ = contact.step(model, s, cols, css, cfg)
+    s1, w, _ = _step(model, s, cols, css, cfg)
     assert w.shape == (n_col, 3)
     dp = mpm.momentum(model, s1) - mpm.momentum(model, s)
     impulse = jnp.sum(w[:, :2], 0) * model.dt
@@ -154,7 +184,7 @@ def test_reaction_balances_particle_momentum(kind, n_col):
 def test_forecast_wrench_shares_split_between_colliders():
     """Each collider gets a non-zero share; the shares add up (checked above)."""
     model, s, cols, css = _momentum_scene()
-    _, w, _ = contact.step(model, s, cols, css, contact.ContactConfig.create("forecast"))
+    _, w, _ = _step(model, s, cols, css, contact.ContactConfig.create("forecast"))
     assert float(jnp.linalg.norm(w[0, :2])) > 0 and float(jnp.linalg.norm(w[1, :2])) > 0
 
 
@@ -179,9 +209,11 @@ def test_band_buffer_tiers_equal_all_particle_forecast(monkeypatch, capacity):
     n = model.n_particles
     sizes = contact.band_buffer_sizes(n, capacity)
     assert len(sizes) == 4
-    f = lambda cfg: jax.jit(lambda st: contact.step(model, st, cols[:1], css[:1], cfg))(s)  # noqa: E731
-    s_a, w_a, _ = f(contact.ContactConfig.create("forecast", band_capacity=0.0))
-    s_b, w_b, _ = f(contact.ContactConfig.create("forecast", band_capacity=capacity))
+    # the reference through the shared _step; the tiered step traced afresh, under the patch
+    s_a, w_a, _ = _step(model, s, cols[:1], css[:1],
+                        contact.ContactConfig.create("forecast", band_capacity=0.0, diagnostics=True))
+    cfg = contact.ContactConfig.create("forecast", band_capacity=capacity)
+    s_b, w_b, _ = jax.jit(lambda st: contact.step(model, st, cols[:1], css[:1], cfg))(s)
     np.testing.assert_allclose(np.asarray(s_b.v), np.asarray(s_a.v), rtol=0, atol=1e-13)
     np.testing.assert_allclose(np.asarray(w_b), np.asarray(w_a), rtol=1e-12, atol=1e-9)
 
@@ -189,7 +221,7 @@ def test_band_buffer_tiers_equal_all_particle_forecast(monkeypatch, capacity):
 @pytest.mark.parametrize("n_col,capacity", [(1, 1.0), (2, 1.0), (1, 0.01)])  # 0.01: overflow -> fallback
 def test_band_buffer_equals_all_particle_forecast(n_col, capacity):
     model, s, cols, css = _momentum_scene()
-    f = lambda cfg: jax.jit(lambda st: contact.step(model, st, cols[:n_col], css[:n_col], cfg))(s)  # noqa: E731
+    f = lambda cfg: _step(model, s, cols[:n_col], css[:n_col], cfg)  # noqa: E731
     s_a, w_a, aux_a = f(contact.ContactConfig.create("forecast", band_capacity=0.0, diagnostics=True))
     s_b, w_b, aux_b = f(contact.ContactConfig.create("forecast", band_capacity=capacity, diagnostics=True))
     np.testing.assert_allclose(np.asarray(s_b.v), np.asarray(s_a.v), rtol=0, atol=1e-13)
@@ -210,7 +242,7 @@ def test_no_colliders_compiles_plain_mpm_step(kind):
     a = jax.make_jaxpr(lambda st: contact.step(model, st, (), (), cfg))(s)
     b = jax.make_jaxpr(lambda st: (mpm.step(model, st), jnp.zeros((0, 3), st.x.dtype), {}))(s)
     assert str(a) == str(b)
-    _, w, aux = contact.step(model, s, (), (), cfg)
+    _, w, aux = jax.eval_shape(lambda st: contact.step(model, st, (), (), cfg), s)
     assert w.shape == (0, 3) and aux == {}
 
 
@@ -250,7 +282,8 @@ def test_float32_in_float32_out():
     cs = sdf.ColliderState.create(jnp.asarray([0.5, 0.30], jnp.float32))
     for kind in MODELS:
         cfg = contact.ContactConfig.create(kind)
-        s1, w, _ = jax.jit(lambda st: contact.step(model, st, (col,), (cs,), cfg))(s)
+        # output dtypes are fixed at trace time: tracing (eval_shape) gives exactly those of a run
+        s1, w, _ = jax.eval_shape(lambda st: contact.step(model, st, (col,), (cs,), cfg), s)
         assert s1.x.dtype == jnp.float32 and s1.v.dtype == jnp.float32 and w.dtype == jnp.float32
 
 
