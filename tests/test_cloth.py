@@ -362,19 +362,20 @@ def test_assembled_hessian_matches_autodiff(case):
 
     @jax.jit
     def products(x, d):  # one compilation for every product compared below
-        blk = lambda exact: cloth.block_matvec(  # noqa: E731
-            model, cloth.assemble_hessian(model, cloth.element_hessian(model, x, exact)), d)
+        eh, eh_gn = cloth.element_hessian(model, x), cloth.element_hessian(model, x, exact_bending=False)
+        blocks = cloth.assemble_hessian(model, eh)
         grad_theta = jax.jacrev(lambda y: cloth.dihedral_angles(model, y))(x)  # (H, n, 3)
         kw_ = model.k_bend * model.hinge_weight
         return dict(
             ref=jax.jvp(grad_g, (x,), (d,))[1],
-            elem=cloth.hessian_matvec(model, cloth.element_hessian(model, x), d),
-            blk_exact=blk(True), blk_gn=blk(False),
-            elem_gn=cloth.hessian_matvec(model, cloth.element_hessian(model, x, exact_bending=False), d),
+            elem=cloth.hessian_matvec(model, eh, d),
+            blk_exact=cloth.block_matvec(model, blocks, d),
+            blk_gn=cloth.block_matvec(model, cloth.assemble_hessian(model, eh_gn), d),
+            elem_gn=cloth.hessian_matvec(model, eh_gn, d),
             bend_ref=jax.jvp(lambda y: jax.grad(cloth.bending_energy, 1)(model, y), (x,), (d,))[1],
             gn_ref=jnp.einsum("h,hia,h->ia", kw_, grad_theta, jnp.einsum("hjb,jb->h", grad_theta, d)),
             dense=jax.jacfwd(grad_g)(x),
-            jacobi=cloth._jacobi(model, cloth.assemble_hessian(model, cloth.element_hessian(model, x))),
+            jacobi=cloth._jacobi(model, blocks),
         )
 
     r = products(x, d)
@@ -432,7 +433,7 @@ def test_stress_towel_dropped_and_tortilla_folded(taco_rollout):
     tort, _, fin2, xs2, _ = taco_rollout
     for mdl, traj in ((towel, xs), (tort, xs2)):
         assert bool(jnp.isfinite(traj).all())
-        ratio, dihedral = jax.vmap(lambda x: cloth.triangle_quality(mdl, x))(traj[::10])
+        ratio, dihedral = jax.jit(jax.vmap(lambda x: cloth.triangle_quality(mdl, x)))(traj[::10])
         assert float(ratio.min()) > 0.5, float(ratio.min())  # no collapsed triangle
         assert float(dihedral.max()) < 0.9 * np.pi  # no folded-over (inverted) hinge
     assert float(xs[:, :, 1].max(1).min()) < 0.05  # it did land ...
@@ -482,8 +483,11 @@ def test_gradients_match_finite_differences(grad_scene, adjoint):
         fin = cloth.rollout(model.replace(k_stretch=k), s0, acts, fext)[0]
         return jnp.sum(w * fin.x) + jnp.sum(fin.v ** 2)
 
-    f = jax.jit(loss)
-    g = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(acts, fext, model.k_stretch)
+    # One compilation: the finite differences use the value half of value_and_grad
+    # (the same forward computation as the loss alone).
+    value_and_grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))
+    f = lambda *a: value_and_grad(*a)[0]  # noqa: E731
+    g = value_and_grad(acts, fext, model.k_stretch)[1]
     k, eps = model.k_stretch, 1e-6
     fd_a = (f(acts + eps * da, fext, k) - f(acts - eps * da, fext, k)) / (2 * eps)
     fd_f = (f(acts, fext + eps * df, k) - f(acts, fext - eps * df, k)) / (2 * eps)
