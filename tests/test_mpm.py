@@ -162,6 +162,9 @@ def _loss32(params, v0, actions, model, x0, F0, w, n_active):
 
 
 _run32 = jax.jit(jax.value_and_grad(_loss32, argnums=(0, 1, 2), has_aux=True))
+# The forward alone (final state, centre of mass per substep), for a test that
+# needs no gradient on a model whose static structure differs from _run32's.
+_fwd32 = jax.jit(_masked_rollout)
 
 
 def _run_f32(model, x0, v0, n_active, F0=None, actions=None, seed=0):
@@ -360,8 +363,9 @@ def test_free_fall_float32_coarse_threshold(freefall32):
     mass) fringe nodes lose their momentum and gravity: the centre of mass lags
     the recurrence by ~3e-4 relative (COM velocity ~0.3 % low after 0.1 s)."""
     model, s0, _ = freefall32
-    model = model.replace(empty_mass_ratio=1e-3)
-    (_, (final, _)), _ = _run_f32(model, np.asarray(s0.x), np.asarray(s0.v), T32)
+    model = model.replace(empty_mass_ratio=1e-3)  # static: a new compilation, forward only
+    final, _ = _fwd32(model, s0, jnp.zeros((T32, N_KINDS, 2), jnp.float32), jnp.int32(T32))
+    assert final.x.dtype == jnp.float32
     _check_freefall(model, s0, final, T32, FREEFALL_RTOL32_DROPPED)
 
 
@@ -644,12 +648,6 @@ def test_hand_written_transfer_vjps_match_autodiff(dim):
         state = mpm.State(x=x, v=v, F=jnp.broadcast_to(jnp.eye(dim), C.shape), C=C)
         return jnp.sum(Wg * mpm.p2g(m, state, st, tau))
 
-    p2g_grad = jax.jit(jax.grad(p2g_loss, argnums=(0, 1, 2, 3)), static_argnums=4)
-    ga = p2g_grad(xj, v, C, tau, "window")
-    gb = p2g_grad(xj, v, C, tau, "scatter")
-    for a, b in zip(ga, gb):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-10 * float(jnp.abs(b).max()))
-
     gv = jnp.asarray(rng.normal(size=(model.n_nodes, dim)))
     Wv = jnp.asarray(rng.normal(size=(n, dim)))
     WC = jnp.asarray(rng.normal(size=(n, dim, dim)))
@@ -667,14 +665,23 @@ def test_hand_written_transfer_vjps_match_autodiff(dim):
     def g2p_new(x, gv):
         return mpm.g2p_velocity(model, mpm.stencil(model, x), gv)
 
-    def loss(fn):
-        return lambda x, gv: jnp.sum(Wv * fn(x, gv)[0]) + jnp.sum(WC * fn(x, gv)[1])
+    def g2p_value_and_grad(fn, x, gv):
+        # (v_p, B) and the gradient of sum(Wv v_p) + sum(WC B) w.r.t. (x, gv)
+        out, pullback = jax.vjp(fn, x, gv)
+        return out, pullback((Wv, WC))
 
-    for a, b in zip(jax.jit(g2p_new)(xj, gv), jax.jit(g2p_ref)(xj, gv)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12 * float(jnp.abs(b).max()))
-    ga = jax.jit(jax.grad(loss(g2p_new), argnums=(0, 1)))(xj, gv)
-    gb = jax.jit(jax.grad(loss(g2p_ref), argnums=(0, 1)))(xj, gv)
+    @jax.jit
+    def everything(x, v, C, tau, gv):  # one compilation for all the comparisons below
+        p2g = jax.grad(p2g_loss, argnums=(0, 1, 2, 3))
+        return (p2g(x, v, C, tau, "window"), p2g(x, v, C, tau, "scatter"),
+                g2p_value_and_grad(g2p_new, x, gv), g2p_value_and_grad(g2p_ref, x, gv))
+
+    ga, gb, (out_new, ga2), (out_ref, gb2) = everything(xj, v, C, tau, gv)
     for a, b in zip(ga, gb):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-10 * float(jnp.abs(b).max()))
+    for a, b in zip(out_new, out_ref):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12 * float(jnp.abs(b).max()))
+    for a, b in zip(ga2, gb2):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-10 * float(jnp.abs(b).max()))
 
 
@@ -695,8 +702,8 @@ def test_sort_by_cell_is_a_permutation_with_the_same_physics():
     key = np.asarray(st.base[:, 0]) * model.n_grid[1] + np.asarray(st.base[:, 1])
     assert np.all(np.diff(key) >= 0)
     acts = jnp.asarray(rng.normal(size=(20, model.n_groups, 2)) * 1e-3)
-    ref = mpm.rollout(model, state, acts)[0]
-    got = mpm.rollout(model_o, state_o, acts)[0]
+    ref = _fwd2(model, state, acts)  # one compilation: the two models share their structure
+    got = _fwd2(model_o, state_o, acts)
     undo = np.argsort(shuffle[np.asarray(perm)])
     for a, b in ((got.x, ref.x), (got.v, ref.v), (got.F, ref.F), (got.C, ref.C)):
         np.testing.assert_allclose(np.asarray(a)[undo], np.asarray(b), rtol=0, atol=1e-12 * max(1.0, float(jnp.abs(b).max())))
