@@ -66,8 +66,7 @@ def _scene_loss(theta, v_base, dv0, half, wx, wv, ww, model, x, cfg):
 
 
 # One compilation per contact model: value and gradient of _scene_loss for a
-# batch of scenes (the finite-difference points and the sweep together).  Under
-# vmap the forecast's band-buffer switch runs both of its branches and selects.
+# batch of scenes (the finite-difference points and the sweep together).
 _scene_value_and_grad = jax.jit(
     jax.vmap(jax.value_and_grad(_scene_loss), in_axes=(0, 0, 0, 0, 0, 0, 0, None, None, None)))
 
@@ -83,7 +82,12 @@ def grad_case(request):
     v0 = np.tile([0.2, -1.0], (n, 1))
     dv0 = rng.normal(size=x.shape)
     wts = rng.normal(size=x.shape)
-    cfg = contact.ContactConfig.create(kind, stiffness=3e4)
+    # The forecast on its band path (the gradient scene has 4-5 band particles, the
+    # sweep up to 8: the default capacity's 10-particle buffer was always taken).
+    # band_capacity=1 makes that path the only one: under vmap a band-buffer
+    # switch would compile and run its all-particle fallback too.  The tiers and
+    # the fallback: test_band_buffer_*.
+    cfg = contact.ContactConfig.create(kind, stiffness=3e4, band_capacity=1.0)
     theta = np.concatenate([BOX_POS, [BOX_ANGLE], BOX_V, [BOX_W], [0.0]])
     n_th = theta.size
     thetas = np.concatenate([theta[None], theta + FD_STEP * np.eye(n_th), theta - FD_STEP * np.eye(n_th)])
