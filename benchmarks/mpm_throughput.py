@@ -10,8 +10,10 @@ falling under gravity in [0, 1]^d with slip walls 3 nodes thick, dt = 1e-4 s:
 
 Models take ``mpm.make_model``'s default ``particle_shards`` (the particles split
 over the CPU devices ``import softmac_jax`` creates, for scenes of >= 8,192
-particles per device); the ``window/unsharded`` rows run the same model on one
-device (also ``scatter/unsharded``: the plain formulation as one would write it).  For every P2G formulation (``Model.p2g_mode``: window, scatter, segment_sum, fused, gather) it
+particles per device); the ``window/unsharded`` and ``scatter/unsharded`` rows
+run the same model on one device (the latter is the plain formulation as one
+would write it).  For every P2G formulation (``Model.p2g_mode``: window,
+scatter, segment_sum, fused, gather) it
 times the forward pass (a jitted ``mpm.rollout`` of ``FWD_STEPS`` substeps, best of a few runs)
 and, for the default formulation and the plain 27-scatter one, forward + backward of
 ``BWD_STEPS`` substeps (``jax.grad`` of the mean final y w.r.t. the initial velocities through
@@ -210,7 +212,7 @@ def main(argv=None) -> None:
                         model, state, _ = jax.block_until_ready(jax.jit(mpm.sort_by_cell)(model, state))
                         sort_s = time.perf_counter() - t0
                     row = dict(engine="jax", scene=scene, dtype=dname, p2g_mode=f"window/{order}",
-                               n_particles=model.n_particles)
+                               n_particles=model.n_particles, particle_shards=model.particle_shards)
                     row.update(forward(model, state, fwd_steps, repeat))
                     if order == "sorted":
                         row["sort_s_incl_compile"] = sort_s

@@ -46,6 +46,10 @@ gathers 3^d rows.  Both have hand-written VJPs (``_window_p2g``,
 ``_window_g2p``): the P2G cotangent is 3^d row gathers, the G2P grid cotangent
 one window scatter, instead of autodiff's window gather / 3^d row scatters and
 short reductions.  ``sort_by_cell`` reorders particles by cell.
+``Model.particle_shards`` = k > 1 splits the particles over k local devices
+inside ``step`` (``shard_map``; each device scatters its particles into its own
+grid copy, the copies are summed with ``psum``): on XLA:CPU this is what uses
+several cores (see SHARD_MIN_PARTICLES).
 
 Units: SI (m, s, kg, Pa).  In 2D, "volume" is area [m^2] and densities are
 [kg/m^2]; stresses then carry [N/m].
