@@ -913,6 +913,10 @@ def step(model: Model, state: State, action: Optional[jax.Array] = None) -> Stat
       state: particle state.
       action: optional (n_groups, d) force [N] on every particle of each
         control group (added as the impulse f dt in P2G).
+
+    With ``model.particle_shards`` = k > 1 the particle stages run on n/k
+    particles per local device (``shard_map``) and the k grids are summed;
+    the result equals k = 1 up to the order of that sum.
     """
     if model.particle_shards > 1:
         return _sharded_step(model, state, action)
