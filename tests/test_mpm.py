@@ -556,8 +556,8 @@ def test_float32_gradient_finite_sparse_128():
     """A 7.7-cell block (3,375 particles) on a 128^3 grid, float32: the default
     empty-node threshold (1e-6 of the mean particle mass) keeps gradients finite.
     Measured on this scene: with empty_mass_ratio = 0 (any node with mass > 0
-    active) every gradient entry is NaN after 10 substeps; 1e-12 and 1e-6 stay
-    finite (40 substeps at 1e-12)."""
+    active) every gradient entry is NaN already after this test's N_SPARSE = 6
+    substeps (and after 10); 1e-12 and 1e-6 stay finite (40 substeps at 1e-12)."""
     model, x, v = _sparse_scene()
     g = _sparse_grad(v, model, x)
     assert g.dtype == jnp.float32
