@@ -9,7 +9,7 @@ falling under gravity in [0, 1]^d with slip walls 3 nodes thick, dt = 1e-4 s:
 * ``2d_128``: 128^2 grid, 122^2 = 14,884 particles.
 
 Models take ``mpm.make_model``'s default ``particle_shards`` (the particles split
-over the CPU devices ``import softmac_jax`` creates, for scenes of >= 8,192
+over the CPU devices ``import softmac_jax`` creates, for scenes of >= 2,048
 particles per device); the ``window/unsharded`` and ``scatter/unsharded`` rows
 run the same model on one device (the latter is the plain formulation as one
 would write it).  For every P2G formulation (``Model.p2g_mode``: window,
@@ -25,8 +25,8 @@ physics cross-check (centre of mass after 100 and 1000 substeps, mean/min det F 
 sum of dloss/dv0_y) are printed.  Every run records the load average (other processes share
 this machine's cores: compare rows taken together, not across invocations).
 
-Run from the repository root: ``python benchmarks/mpm_throughput.py [--quick] [--no-peers]``.
-Writes ``benchmarks/results/mpm_throughput[_quick].json`` and ``.png``.
+Run from the repository root: ``python benchmarks/mpm_throughput.py [--quick] [--no-peers] [--scenes ..] [--out NAME]``.
+Writes ``benchmarks/results/mpm_throughput[_quick].json`` (or NAME.json) and ``.png``.
 """
 
 from __future__ import annotations
@@ -159,6 +159,7 @@ def main(argv=None) -> None:
     ap.add_argument("--no-peers", action="store_true", help="skip the Taichi/Warp peers")
     ap.add_argument("--scenes", default=None, help="comma-separated subset of " + ",".join(SCENES))
     ap.add_argument("--modes", default=",".join(mpm.P2G_MODES), help="P2G formulations to time")
+    ap.add_argument("--out", default=None, help="result name (default mpm_throughput[_quick])")
     args = ap.parse_args(argv)
     quick = args.quick
     jax.config.update("jax_enable_x64", True)  # float64 rows; float32 rows build float32 inputs
@@ -269,7 +270,7 @@ def main(argv=None) -> None:
             print_table(checks)
     else:
         checks = []
-    name = "mpm_throughput_quick" if quick else "mpm_throughput"
+    name = args.out or ("mpm_throughput_quick" if quick else "mpm_throughput")
     write_json(name, dict(quick=quick, fwd_steps=fwd_steps, bwd_steps=bwd_steps, jax_rows=rows, peers=peers,
                           ratios=ratios, physics_check=checks))
     plot(rows + peers, RESULTS / f"{name}.png")

@@ -125,10 +125,11 @@ P2G_MODES = ("window", "scatter", "segment_sum", "fused", "gather")
 # single-device step gained nothing on the 2-core machine here (32 ms per 3D
 # 64^3 / 64k substep on one core vs 35 ms on two), while two CPU devices ran
 # the same substep 1.36x faster.  The automatic choice shards only scenes of
-# at least SHARD_MIN_PARTICLES per device (the psum of the whole grid and the
-# per-substep device rendezvous cost more than they save on small scenes).
+# at least SHARD_MIN_PARTICLES per device: forward, 2 devices vs 1, same
+# process: 3D 16^3 / 1,000 particles 0.55 vs 0.55 ms/substep, 32^3 / 4,096: 1.88 vs
+# 2.01, 8,000: 3.39 vs 5.10; 2D 128^2 / 14,884: 1.61 vs 2.39.
 SHARD_AXIS = "particles"
-SHARD_MIN_PARTICLES = 8192
+SHARD_MIN_PARTICLES = 2048
 # Particles per cell the "gather" P2G can hold (2 per cell per axis at rest);
 # a fuller cell makes that P2G return NaN rather than drop mass silently.
 GATHER_CELL_CAPACITY = {2: 16, 3: 32}
