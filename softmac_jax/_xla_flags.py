@@ -50,14 +50,9 @@ def apply() -> None:
     if not _jaxlib_version().startswith("0.10."):
         _state["reason"] = f"jaxlib {_jaxlib_version()!r} is not the benchmarked 0.10.x"
         return
-    try:
-        from jax._src import xla_bridge
-
-        if getattr(xla_bridge, "_backends", None):
-            _state["reason"] = "a JAX backend was initialised before import softmac_jax"
-            return
-    except Exception:  # noqa: BLE001
-        pass
+    if _backend_exists():
+        _state["reason"] = "a JAX backend was initialised before import softmac_jax"
+        return
     os.environ["XLA_FLAGS"] = (flags + " " + FLAG).strip()
     _state["applied"] = True
 
