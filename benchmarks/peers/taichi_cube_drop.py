@@ -6,7 +6,10 @@ Taichi 1.7.4 cannot differentiate ``ti.svd``, which stays available to the forwa
 ``polar="svd"``) and measures
 
 * forward throughput (particle-substeps/s over ``substeps_fwd`` substeps after warm-up), with the
-  P2G loop either serialised (``ti.loop_config(serialize=True)``) or parallel with atomics;
+  P2G scatter loop either serialised (``ti.loop_config(serialize=True)``) or parallel with atomics;
+  the stress (polar decomposition) always runs in its own parallel kernel before it (measured
+  3D 64^3 / 64k, 2026-12-15: serial scatter 2.64 M particle-substeps/s with the stress split out vs
+  1.99 M with the stress inside the serialised loop; parallel atomics 1.37 vs 1.34 M);
 * forward + backward wall time of ``substeps_bwd`` substeps for loss = mean final y, in the
   DiffTaichi pattern: particle fields x, v, C, F stored for every substep, the grid cleared and
   recomputed per substep in the backward sweep, kernels differentiated with ``kernel.grad``
@@ -124,10 +127,11 @@ def _make_sim(ti, sc: dict, n_grid: int, n_slots: int, *, serial: bool, grad: bo
             grid_p[base + offset] += weight * (mv + affine @ dpos)
             grid_m[base + offset] += weight * p_mass
 
-    # The differentiable simulation computes the stress in its own kernel into a scratch field:
-    # Taichi's reverse-mode pass on one fused P2G kernel (6 unrolled Newton steps + 27 unrolled
-    # scatters) took ~400 s to compile here; split, each adjoint kernel compiles in seconds.
-    affine_f = ti.Matrix.field(3, 3, fp, shape=(n,) if grad else (), needs_grad=grad)
+    # The stress is computed in its own (parallel) kernel into a scratch field, the scatter loop
+    # after it: serialising a fused loop would serialise the polar decomposition too (25 % slower
+    # forward), and Taichi's reverse-mode pass on one fused P2G kernel (6 unrolled Newton steps +
+    # 27 unrolled scatters) took ~400 s to compile here; split, each adjoint kernel compiles in seconds.
+    affine_f = ti.Matrix.field(3, 3, fp, shape=(n,), needs_grad=grad)
 
     @ti.kernel
     def stress(s: ti.i32, t: ti.i32):
@@ -139,12 +143,6 @@ def _make_sim(ti, sc: dict, n_grid: int, n_slots: int, *, serial: bool, grad: bo
         ti.loop_config(serialize=serial)
         for p in range(n):
             scatter(s, p, affine_f[p])
-
-    @ti.kernel
-    def p2g_fused(s: ti.i32, t: ti.i32):
-        ti.loop_config(serialize=serial)
-        for p in range(n):
-            scatter(s, p, affine_of(s, t, p))
 
     @ti.kernel
     def grid_op():
@@ -192,11 +190,8 @@ def _make_sim(ti, sc: dict, n_grid: int, n_slots: int, *, serial: bool, grad: bo
 
     def substep(s, t):
         clear_grid()
-        if grad:
-            stress(s, t)
-            p2g_split(s, t)
-        else:
-            p2g_fused(s, t)
+        stress(s, t)
+        p2g_split(s, t)
         grid_op()
         g2p(s, t)
 
