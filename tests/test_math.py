@@ -5,9 +5,11 @@ The SVD is checked for reconstruction, orthogonality, proper rotations, sorting
 and the sign convention on random, repeated (F = I, two equal values),
 near-zero and inverted matrices in 2D and 3D, float32 and float64.
 ``isotropic_map`` is checked against a direct fixed-corotated formula (R from
-``jnp.linalg.svd``) and its gradient against central finite differences in
+numpy's LAPACK SVD) and its gradient against central finite differences in
 float64, including at F = I and at two equal singular values.
 """
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -18,6 +20,12 @@ from softmac_jax import math as smath
 from softmac_jax.math import isotropic_map, svd
 
 DIMS = (2, 3)
+# The programs here act on a few dozen matrices: compile time is nearly all of
+# their cost, so they compile with LLVM at -O0 (as tests/test_articulated.py
+# does). Same HLO, no fast-math either way: results differ from the default
+# build in the last bits at most; every tolerance is unchanged.
+FAST = dict(compiler_options={"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True})
+jit = functools.partial(jax.jit, **FAST)
 DTYPES = (np.float32, np.float64)
 # Reconstruction / orthogonality / determinant errors, relative to |F|: the 2x2
 # closed form and the 3x3 Jacobi (6 sweeps in float64, 4 in float32) measured
@@ -84,7 +92,7 @@ def test_svd_properties(dim, dtype):
     F64 = np.concatenate([cases[k] for k in names])
     label = np.concatenate([[k] * len(cases[k]) for k in names])
     F = jnp.asarray(F64, dtype)
-    U, s, V = jax.jit(svd)(F)
+    U, s, V = jit(svd)(F)
     assert U.dtype == s.dtype == V.dtype == dtype
     U, s, V = (np.asarray(a, np.float64) for a in (U, s, V))
     Fd = np.asarray(F, np.float64)
@@ -125,7 +133,7 @@ def test_svd_rejects_bad_size():
 
 def test_svd_has_no_gradient():
     F = jnp.asarray(np.random.default_rng(1).normal(size=(4, 2, 2)))
-    g = jax.grad(lambda F: jnp.sum(svd(F)[1]))(F)
+    g = jit(jax.grad(lambda F: jnp.sum(svd(F)[1])))(F)
     assert np.all(np.asarray(g) == 0.0)
 
 
@@ -143,11 +151,13 @@ def _corotated_spectral(s, p):
 
 
 def _corotated_direct(F, mu, lam):
-    """P = 2 mu (F - R) + lam (J - 1) J F^-T with R = U V^T from jnp.linalg.svd."""
-    U, _, Vt = jnp.linalg.svd(F)
+    """P = 2 mu (F - R) + lam (J - 1) J F^-T with R = U V^T from numpy's LAPACK SVD
+    (float64 on the host: an independent reference, and no eager JAX compilations)."""
+    F, mu, lam = (np.asarray(a, np.float64) for a in (F, mu, lam))
+    U, _, Vt = np.linalg.svd(F)
     R = U @ Vt
-    J = jnp.linalg.det(F)
-    FinvT = jnp.swapaxes(jnp.linalg.inv(F), -1, -2)
+    J = np.linalg.det(F)
+    FinvT = np.swapaxes(np.linalg.inv(F), -1, -2)
     return 2.0 * mu[:, None, None] * (F - R) + (lam * (J - 1.0) * J)[:, None, None] * FinvT
 
 
@@ -172,9 +182,9 @@ def test_isotropic_map_value_matches_direct(dim, dtype):
     F64 = _positive_cases(dim)
     F = jnp.asarray(F64, dtype)
     p = _params(len(F), dtype)
-    Y = jax.jit(lambda F, p: isotropic_map(_corotated_spectral, F, p))(F, p)
+    Y = jit(lambda F, p: isotropic_map(_corotated_spectral, F, p))(F, p)
     assert Y.shape == (len(F), 1, dim, dim) and Y.dtype == dtype
-    ref = _corotated_direct(jnp.asarray(F64), jnp.asarray(p["mu"], np.float64), jnp.asarray(p["lam"], np.float64))
+    ref = _corotated_direct(F64, p["mu"], p["lam"])
     err = np.abs(np.asarray(Y[:, 0], np.float64) - np.asarray(ref))
     scale = np.abs(np.asarray(ref)).max()
     assert err.max() <= ISO_RTOL[dtype] * scale, err.max() / scale
@@ -188,9 +198,18 @@ def _iso_loss(F, p, W):
     return jnp.sum(W * isotropic_map(_corotated_spectral, F, p))
 
 
-# Compiled once per shape and shared by all gradient cases.
-_iso_loss_jit = jax.jit(_iso_loss)
-_iso_grad_jit = jax.jit(jax.grad(_iso_loss, argnums=(0, 1)))
+# Compiled once per shape and shared by all gradient cases: the finite
+# differences use the value half of the same value_and_grad (one compilation,
+# the same forward computation as the loss alone).
+_iso_value_and_grad = jit(jax.value_and_grad(_iso_loss, argnums=(0, 1)))
+
+
+def _iso_loss_jit(F, p, W):
+    return _iso_value_and_grad(F, p, W)[0]
+
+
+def _iso_grad_jit(F, p, W):
+    return _iso_value_and_grad(F, p, W)[1]
 
 
 @pytest.mark.parametrize("dim", DIMS)
@@ -243,12 +262,17 @@ def test_isotropic_map_gradient_at_identity_is_linear_elasticity():
 
 
 def test_safe_helpers_finite_at_zero():
-    z = jnp.zeros((2, 3))
-    assert np.all(np.asarray(jax.grad(lambda x: jnp.sum(smath.safe_norm(x)))(z)) == 0)
-    assert np.all(np.isfinite(np.asarray(jax.grad(lambda x: jnp.sum(smath.safe_normalize(x)))(z))))
-    g = jax.grad(lambda b: smath.safe_div(1.0, b))(0.0)
+    @jit
+    def probes(z, b, x):  # one compilation (op-by-op eager differentiation compiled each op)
+        return (jax.grad(lambda x: jnp.sum(smath.safe_norm(x)))(z),
+                jax.grad(lambda x: jnp.sum(smath.safe_normalize(x)))(z),
+                jax.grad(lambda b: smath.safe_div(1.0, b))(b), smath.safe_norm(x))
+
+    g_norm, g_normalize, g, norm = probes(jnp.zeros((2, 3)), 0.0, jnp.asarray([3.0, 4.0]))
+    assert np.all(np.asarray(g_norm) == 0)
+    assert np.all(np.isfinite(np.asarray(g_normalize)))
     assert g == 0.0
-    np.testing.assert_allclose(smath.safe_norm(jnp.asarray([3.0, 4.0])), 5.0)
+    np.testing.assert_allclose(norm, 5.0)
 
 
 # ---------------------------------------------------------------------------
@@ -266,7 +290,7 @@ def test_polar_rotation_matches_svd(dim, dtype):
     from softmac_jax.mpm import POLAR_CHANGE_TOL
 
     F64 = _positive_cases(dim)
-    R, det, change = jax.jit(smath.polar_rotation)(jnp.asarray(F64, dtype))
+    R, det, change = jit(smath.polar_rotation)(jnp.asarray(F64, dtype))
     U, _, Vt = np.linalg.svd(F64)
     ref = U @ Vt
     assert R.dtype == dtype
@@ -280,8 +304,9 @@ def test_polar_rotation_gradient_vs_fd(dim):
     rng = np.random.default_rng(11)
     F = jnp.asarray(_positive_cases(dim, seed=3))
     W = jnp.asarray(rng.normal(size=F.shape))
-    loss = jax.jit(lambda F: jnp.sum(W * smath.polar_rotation(F)[0]))
-    g = jax.jit(jax.grad(lambda F: jnp.sum(W * smath.polar_rotation(F)[0])))(F)
+    value_and_grad = jit(jax.value_and_grad(lambda F: jnp.sum(W * smath.polar_rotation(F)[0])))
+    loss = lambda F: value_and_grad(F)[0]  # noqa: E731  (one compilation for loss and gradient)
+    g = value_and_grad(F)[1]
     assert np.all(np.isfinite(np.asarray(g)))
     for _ in range(3):
         dF = jnp.asarray(rng.normal(size=F.shape))
@@ -302,17 +327,21 @@ def test_corotated_polar_path_equals_svd_path(dim):
     F_bad = F.at[0].set(jnp.diag(jnp.asarray([1.0] * (dim - 1) + [-0.5])))  # forces the fallback
     W = jnp.asarray(np.random.default_rng(2).normal(size=F.shape))
 
-    def loss(F):
-        return jnp.sum(W * mpm._corotated_tau(F, p))
-
     fn = mpm._make_spectral_fn((mpm.Material.ELASTIC,), False)
-    tau_fn = jax.jit(lambda F: mpm._corotated_tau(F, p))
-    P_fn = jax.jit(lambda F: isotropic_map(fn, F, p)[:, 0])
+
+    def ref_tau(F):  # tau = P F^T with P from the SVD-based isotropic_map
+        return jnp.einsum("nij,nkj->nik", isotropic_map(fn, F, p)[:, 0], F)
+
+    @jit
+    def values_and_grads(F):
+        # One compilation for both paths (was four): jax.vjp gives each value
+        # together with the gradient of sum(W * value).
+        tau, pull_fast = jax.vjp(lambda F: mpm._corotated_tau(F, p), F)
+        ref, pull_ref = jax.vjp(ref_tau, F)
+        return tau, ref, pull_fast(W)[0], pull_ref(W)[0]
+
     for Fx in (F, F_bad):
-        tau = tau_fn(Fx)
-        P = P_fn(Fx)
-        ref = jnp.einsum("nij,nkj->nik", P, Fx)
+        tau, ref, g_fast, g_ref = values_and_grads(Fx)
         np.testing.assert_allclose(np.asarray(tau), np.asarray(ref), atol=1e-11)
-    g_fast = jax.jit(jax.grad(loss))(F)
-    g_ref = jax.jit(jax.grad(lambda F: jnp.sum(W * jnp.einsum("nij,nkj->nik", isotropic_map(fn, F, p)[:, 0], F))))(F)
-    np.testing.assert_allclose(np.asarray(g_fast), np.asarray(g_ref), atol=1e-9)
+        if Fx is F:  # gradients compared where the fast path takes the polar branch
+            np.testing.assert_allclose(np.asarray(g_fast), np.asarray(g_ref), atol=1e-9)
