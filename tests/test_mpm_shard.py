@@ -14,8 +14,6 @@ sharded model is the same model with ``particle_shards=2`` forced (the automatic
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -30,11 +28,6 @@ N_STEPS = 20
 # little by 50 substeps of elastic dynamics.
 STATE_ATOL = 1e-12
 GRAD_RTOL = 1e-10
-# 216 particles on a 16^3 grid: compile time is nearly all of these tests' cost,
-# so they compile with LLVM at -O0 (as tests/test_articulated.py does). Same HLO
-# (the shard_map / psum structure under test is untouched), no fast-math.
-FAST = dict(compiler_options={"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True})
-jit = functools.partial(jax.jit, **FAST)
 
 pytestmark = pytest.mark.skipif(len(jax.local_devices()) < 2, reason="needs 2 local devices (tests/conftest.py sets 2)")
 
@@ -56,7 +49,7 @@ MODEL2 = MODEL1.replace(particle_shards=2)
 ACTIONS = jnp.asarray(np.random.default_rng(4).normal(size=(N_STEPS, 2, 3)) * 1e-3)
 
 
-@jit
+@jax.jit
 def _roll(model, state, actions):
     return mpm.rollout(model, state, actions)[0]
 
@@ -68,7 +61,7 @@ def _loss(params, v0, actions, model, checkpoint):
     return jnp.sum(w * final.x) + jnp.sum(final.F[:, 0, 0])
 
 
-_grad = jit(jax.grad(_loss, argnums=(0, 1, 2)), static_argnames=("checkpoint",))
+_grad = jax.jit(jax.grad(_loss, argnums=(0, 1, 2)), static_argnames=("checkpoint",))
 
 
 def test_sharded_rollout_equals_unsharded():
@@ -96,9 +89,9 @@ def test_sharded_gradients_equal_unsharded():
 def test_sharded_step_under_vmap():
     """A batch of two scenes (different initial velocities), sharded inside vmap."""
     vs = jnp.stack([STATE.v, -STATE.v])
-    batched = jit(jax.vmap(lambda v: mpm.rollout(MODEL2, STATE.replace(v=v), n_steps=10)[0].x))(vs)
+    batched = jax.jit(jax.vmap(lambda v: mpm.rollout(MODEL2, STATE.replace(v=v), n_steps=10)[0].x))(vs)
     # one compilation for both scenes (a jax.jit per loop iteration compiled twice)
-    unbatched = jit(lambda v: mpm.rollout(MODEL1, STATE.replace(v=v), n_steps=10)[0].x)
+    unbatched = jax.jit(lambda v: mpm.rollout(MODEL1, STATE.replace(v=v), n_steps=10)[0].x)
     for i in range(2):
         np.testing.assert_allclose(batched[i], unbatched(vs[i]), rtol=0, atol=STATE_ATOL)
 
