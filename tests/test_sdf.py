@@ -278,8 +278,7 @@ def test_size_parameter_gradients():
         return sdf.collider_sdf(sdf.ring(z[0], z[1]), st, x)[0]
 
     z0 = jnp.asarray([0.25, 1 / 32])
-    f = jax.jit(f)
-    _assert_rel(jax.jit(jax.jacrev(f))(z0), _fd_jacobian(f, z0))
+    _assert_value_jacobian(f, z0)
 
     def g(z):
         return sdf.collider_sdf(sdf.open_cup(z[0], z[1], z[2]), st3, x3)[0]
@@ -287,8 +286,13 @@ def test_size_parameter_gradients():
     st3 = sdf.ColliderState.create(jnp.zeros(3))
     x3 = _sample_points(SHAPES["cup3"])
     z0 = jnp.asarray([0.06, 0.15, 0.01])
-    g = jax.jit(g)
-    _assert_rel(jax.jit(jax.jacrev(g))(z0), _fd_jacobian(g, z0))
+    _assert_value_jacobian(g, z0)
+
+
+def _assert_value_jacobian(f, z0):
+    """jacrev(f) vs central differences of f, both from one compiled program."""
+    both = jax.jit(lambda z: (f(z), jax.jacrev(f)(z)))
+    _assert_rel(both(z0)[1], _fd_jacobian(lambda z: both(z)[0], z0))
 
 
 DEGENERATE = [
