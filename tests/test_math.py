@@ -9,8 +9,6 @@ numpy's LAPACK SVD) and its gradient against central finite differences in
 float64, including at F = I and at two equal singular values.
 """
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,12 +18,11 @@ from softmac_jax import math as smath
 from softmac_jax.math import isotropic_map, svd
 
 DIMS = (2, 3)
-# The programs here act on a few dozen matrices: compile time is nearly all of
-# their cost, so they compile with LLVM at -O0 (as tests/test_articulated.py
-# does). Same HLO, no fast-math either way: results differ from the default
-# build in the last bits at most; every tolerance is unchanged.
-FAST = dict(compiler_options={"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True})
-jit = functools.partial(jax.jit, **FAST)
+# Default XLA:CPU optimisation level, as users build these functions: LLVM -O0
+# would save ~8 s of compile time here, but at -O0 XLA:CPU miscomputed the box
+# SDF's reverse-mode Jacobian (NaN, tests/test_sdf.py), so the core numerics are
+# tested as compiled by default.
+jit = jax.jit
 DTYPES = (np.float32, np.float64)
 # Reconstruction / orthogonality / determinant errors, relative to |F|: the 2x2
 # closed form and the 3x3 Jacobi (6 sweeps in float64, 4 in float32) measured
