@@ -96,6 +96,7 @@ def child(policy, n_steps: int, n_particles: int, n_grid: int, max_run_gib: floa
                   "alias_size_in_bytes", "generated_code_size_in_bytes"):
             mem[k] = int(getattr(ma, k, 0) or 0)
     out = dict(policy=str(policy), n_steps=n_steps, n_particles=int(x.shape[0]), n_grid=n_grid,
+               particle_shards=model.particle_shards, child_n_devices=len(jax.devices()),
                compile_s=compile_s, baseline_rss_gib=base_rss / GIB, rss_after_compile_gib=_maxrss_bytes() / GIB,
                xla_temp_gib=mem.get("temp_size_in_bytes", 0) / GIB, xla=mem)
     if max_run_gib < 0:
@@ -172,7 +173,7 @@ def main() -> None:
     )
     write_json(args.out or ("mpm_memory_quick" if args.quick else "mpm_memory"), payload)
     print(f"environment: {environment()}")
-    print_table(rows, ["policy", "n_steps", "n_particles", "xla_temp_gib", "baseline_rss_gib", "rss_after_compile_gib",
+    print_table(rows, ["policy", "n_steps", "n_particles", "particle_shards", "xla_temp_gib", "baseline_rss_gib", "rss_after_compile_gib",
                        "peak_rss_gib", "compile_s", "run_s", "grad_finite", "loadavg_1m"])
     if best:
         print(f"best: {best['policy']} peak RSS {best['peak_rss_gib']:.3f} GiB (target <= {TARGET_GIB} GiB)")

@@ -127,7 +127,10 @@ P2G_MODES = ("window", "scatter", "segment_sum", "fused", "gather")
 # the same substep 1.36x faster.  The automatic choice shards only scenes of
 # at least SHARD_MIN_PARTICLES per device: forward, 2 devices vs 1, same
 # process: 3D 16^3 / 1,000 particles 0.55 vs 0.55 ms/substep, 32^3 / 4,096: 1.88 vs
-# 2.01, 8,000: 3.39 vs 5.10; 2D 128^2 / 14,884: 1.61 vs 2.39.
+# 2.01, 8,000: 3.39 vs 5.10; 2D 128^2 / 14,884: 1.61 vs 2.39.  The gain depends on
+# the machine's state: in benchmarks/results/mpm_throughput_3d64.json (3D 64^3 /
+# 64k) the float32 forward was 1.77 M particle-substeps/s sharded vs 1.80 M on one
+# device, forward+backward 20.0 vs 22.0 s, float64 forward 0.99 vs 0.77 M.
 SHARD_AXIS = "particles"
 SHARD_MIN_PARTICLES = 2048
 # Particles per cell the "gather" P2G can hold (2 per cell per axis at rest);
