@@ -18,11 +18,6 @@ from softmac_jax import math as smath
 from softmac_jax.math import isotropic_map, svd
 
 DIMS = (2, 3)
-# Default XLA:CPU optimisation level, as users build these functions: LLVM -O0
-# would save ~8 s of compile time here, but at -O0 XLA:CPU miscomputed the box
-# SDF's reverse-mode Jacobian (NaN, tests/test_sdf.py), so the core numerics are
-# tested as compiled by default.
-jit = jax.jit
 DTYPES = (np.float32, np.float64)
 # Reconstruction / orthogonality / determinant errors, relative to |F|: the 2x2
 # closed form and the 3x3 Jacobi (6 sweeps in float64, 4 in float32) measured
@@ -89,7 +84,7 @@ def test_svd_properties(dim, dtype):
     F64 = np.concatenate([cases[k] for k in names])
     label = np.concatenate([[k] * len(cases[k]) for k in names])
     F = jnp.asarray(F64, dtype)
-    U, s, V = jit(svd)(F)
+    U, s, V = jax.jit(svd)(F)
     assert U.dtype == s.dtype == V.dtype == dtype
     U, s, V = (np.asarray(a, np.float64) for a in (U, s, V))
     Fd = np.asarray(F, np.float64)
@@ -130,7 +125,7 @@ def test_svd_rejects_bad_size():
 
 def test_svd_has_no_gradient():
     F = jnp.asarray(np.random.default_rng(1).normal(size=(4, 2, 2)))
-    g = jit(jax.grad(lambda F: jnp.sum(svd(F)[1])))(F)
+    g = jax.jit(jax.grad(lambda F: jnp.sum(svd(F)[1])))(F)
     assert np.all(np.asarray(g) == 0.0)
 
 
@@ -179,7 +174,7 @@ def test_isotropic_map_value_matches_direct(dim, dtype):
     F64 = _positive_cases(dim)
     F = jnp.asarray(F64, dtype)
     p = _params(len(F), dtype)
-    Y = jit(lambda F, p: isotropic_map(_corotated_spectral, F, p))(F, p)
+    Y = jax.jit(lambda F, p: isotropic_map(_corotated_spectral, F, p))(F, p)
     assert Y.shape == (len(F), 1, dim, dim) and Y.dtype == dtype
     ref = _corotated_direct(F64, p["mu"], p["lam"])
     err = np.abs(np.asarray(Y[:, 0], np.float64) - np.asarray(ref))
@@ -198,7 +193,7 @@ def _iso_loss(F, p, W):
 # Compiled once per shape and shared by all gradient cases: the finite
 # differences use the value half of the same value_and_grad (one compilation,
 # the same forward computation as the loss alone).
-_iso_value_and_grad = jit(jax.value_and_grad(_iso_loss, argnums=(0, 1)))
+_iso_value_and_grad = jax.jit(jax.value_and_grad(_iso_loss, argnums=(0, 1)))
 
 
 def _iso_loss_jit(F, p, W):
@@ -259,7 +254,7 @@ def test_isotropic_map_gradient_at_identity_is_linear_elasticity():
 
 
 def test_safe_helpers_finite_at_zero():
-    @jit
+    @jax.jit
     def probes(z, b, x):  # one compilation (op-by-op eager differentiation compiled each op)
         return (jax.grad(lambda x: jnp.sum(smath.safe_norm(x)))(z),
                 jax.grad(lambda x: jnp.sum(smath.safe_normalize(x)))(z),
@@ -287,7 +282,7 @@ def test_polar_rotation_matches_svd(dim, dtype):
     from softmac_jax.mpm import POLAR_CHANGE_TOL
 
     F64 = _positive_cases(dim)
-    R, det, change = jit(smath.polar_rotation)(jnp.asarray(F64, dtype))
+    R, det, change = jax.jit(smath.polar_rotation)(jnp.asarray(F64, dtype))
     U, _, Vt = np.linalg.svd(F64)
     ref = U @ Vt
     assert R.dtype == dtype
@@ -301,7 +296,7 @@ def test_polar_rotation_gradient_vs_fd(dim):
     rng = np.random.default_rng(11)
     F = jnp.asarray(_positive_cases(dim, seed=3))
     W = jnp.asarray(rng.normal(size=F.shape))
-    value_and_grad = jit(jax.value_and_grad(lambda F: jnp.sum(W * smath.polar_rotation(F)[0])))
+    value_and_grad = jax.jit(jax.value_and_grad(lambda F: jnp.sum(W * smath.polar_rotation(F)[0])))
     loss = lambda F: value_and_grad(F)[0]  # noqa: E731  (one compilation for loss and gradient)
     g = value_and_grad(F)[1]
     assert np.all(np.isfinite(np.asarray(g)))
@@ -329,7 +324,7 @@ def test_corotated_polar_path_equals_svd_path(dim):
     def ref_tau(F):  # tau = P F^T with P from the SVD-based isotropic_map
         return jnp.einsum("nij,nkj->nik", isotropic_map(fn, F, p)[:, 0], F)
 
-    @jit
+    @jax.jit
     def values_and_grads(F):
         # One compilation for both paths (was four): jax.vjp gives each value
         # together with the gradient of sum(W * value).
