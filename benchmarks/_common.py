@@ -9,7 +9,13 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+import softmac_jax
+
 RESULTS = Path(__file__).resolve().parent / "results"
+
+#: The benchmarks run with the project's XLA:CPU settings (see softmac_jax.runtime);
+#: every result records what was applied in its environment block.
+CPU_CONFIG = softmac_jax.configure_cpu()
 
 
 def environment() -> dict[str, Any]:
@@ -36,6 +42,8 @@ def environment() -> dict[str, Any]:
         n_cpu=os.cpu_count(),
         python=platform.python_version(),
         xla_flags=os.environ.get("XLA_FLAGS", ""),
+        cpu_config=dict(ynn_flag=CPU_CONFIG.ynn_flag, n_devices=CPU_CONFIG.n_devices,
+                        reasons=list(CPU_CONFIG.reasons)),
         loadavg=os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         time=time.strftime("%Y-%m-%dT%H:%M:%S"),
     )

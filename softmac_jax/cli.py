@@ -96,6 +96,9 @@ def main(argv=None) -> int:
     d.add_argument("--size", type=int, default=320, help="image size in pixels (default 320)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
+    from softmac_jax.runtime import configure_cpu
+
+    configure_cpu()  # the project's XLA:CPU settings, before the first JAX computation
     if args.command == "demo":
         info = run_demo(args.out, args.n_grid, args.frames, args.fps, args.size, args.quiet)
         print(f"wrote {info['gif']} and {info['png']} ({info['n_particles']} particles, "

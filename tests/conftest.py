@@ -4,8 +4,8 @@
 against central finite differences in float64.  Library code never hard-codes a
 dtype: float32 tests build float32 inputs explicitly and assert float32 outputs.
 
-Two CPU devices, as ``import softmac_jax`` asks for on a machine with >= 2
-cores (softmac_jax/_xla_flags.py), so that the MPM particle sharding is tested
+Two CPU devices, as ``softmac_jax.configure_cpu()`` asks for on a machine with >= 2
+cores, so that the MPM particle sharding is tested
 (tests/test_mpm_shard.py) whatever the core count.
 """
 
@@ -16,3 +16,10 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+# The project's XLA:CPU settings (the YNN reduce flag on jaxlib 0.10.x; the device
+# count above is left alone since XLA_FLAGS already sets it), as the CLI and the
+# benchmarks apply them; importing softmac_jax itself changes nothing.
+from softmac_jax.runtime import configure_cpu  # noqa: E402
+
+configure_cpu()
