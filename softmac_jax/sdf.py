@@ -10,10 +10,10 @@ which maps ``x`` into the body frame, ``x_l = Rᵀ (x − p)``, evaluates the sh
 distance ``d`` (negative inside the solid) and outward unit normal ``n_l`` there, and
 returns ``n = R n_l`` in the world frame.  For the analytic shapes ``n`` is the exact
 gradient of ``d`` wherever ``d`` is differentiable (everywhere off the medial axis and
-off the surface); everything is differentiable in the query point, the pose and the size
-parameters, with NaN-free gradients at the degenerate points (centre of a sphere, the
-axis of a cylinder, box edges), via the double-``where`` helpers of
-:mod:`softmac_jax.math`.
+off the surface; the ellipsoid, below, is the one approximate shape); everything is
+differentiable in the query point, the pose and the size parameters, with NaN-free
+gradients at the degenerate points (centre of a sphere, the axis of a cylinder, box
+edges), via the double-``where`` helpers of :mod:`softmac_jax.math`.
 
 Conventions
 -----------
@@ -21,10 +21,10 @@ Conventions
   and the outward normal +y; capsules, cylinders, cups and lathes have their axis along y.
 * 3D orientation is a unit quaternion ``(w, x, y, z)`` (renormalised wherever it is
   used); 2D orientation is an angle ``(1,)`` [rad], counter-clockwise.
-* Angular velocity is world-frame: ``(3,)`` in 3D, ``(1,)`` (the z component) in 2D.
-  ``point_velocity`` is ``v + ω × (x − p)``; in 2D ``ω × r = ω (−r_y, r_x)``.  (The
-  reference code treats (v, ω) as body-frame, which is inconsistent with its own
-  world-frame kinematic update; softmac_facts.md §2, §3.2.  We use world frame for both.)
+* Linear and angular velocity are world-frame: ``(3,)`` in 3D, ``(1,)`` (the z
+  component) in 2D.  ``velocity`` is the velocity of the body origin ``position`` (the
+  collider's reference point, about which contact reports its torque), and
+  ``point_velocity`` is ``v + ω × (x − p)``; in 2D ``ω × r = ω (−r_y, r_x)``.
 * Output dtype follows the query points ``x``: parameters and pose are cast to
   ``x.dtype``.
 
@@ -32,6 +32,18 @@ Analytic shapes
 ---------------
 Box: ``q = |x| − h``, ``d = |max(q, 0)| + min(max_i q_i, 0)`` (the standard exact box
 distance).  Sphere/circle ``|x| − r``; capsule ``|x − clamp(x_y, ±l) e_y| − r``.
+
+Ellipsoid (ellipse in 2D) of radii ``r``: the exact distance has no closed form, so
+:class:`Ellipsoid` uses the closed-form first-order estimate ``d = k0 (k0 − 1) / k1``
+with ``k0 = |x / r|`` and ``k1 = |x / r²|`` (one Newton step of the level-set function
+``k0 − 1``; Quílez).  Its zero set and sign are exact (``d < 0`` exactly inside, ``d = 0``
+exactly on the surface).  With ``r_min``/``r_max`` the smallest/largest radius and
+``d*`` the exact signed distance: everywhere ``r_min/r_max ≤ d/d* ≤ r_max/r_min``;
+near the surface ``|d − d*| ≤ d*² r_max / (2 r_min²)`` to second order in ``d*`` (and
+checked numerically for ``|d*| ≤ r_min / 10``); exact for a sphere.
+Its normal is ``normalize(x / r²)``, the exact outward normal on the surface (the
+normalised gradient of the level-set function, not ``∇d`` off the surface).
+
 Shapes of revolution (cylinder, open cup, lathe) evaluate an exact 2D polygon distance in
 the meridian half-plane ``(ρ, y)``, ``ρ = |(x, z)|`` (in 2D ``ρ = |x|``, which makes the
 same profile a mirror-symmetric 2D shape): the nearest point of a solid of revolution lies
@@ -42,28 +54,24 @@ the even–odd inside test).  The 2D ring (annulus) is
 
 Mesh SDFs (3D)
 --------------
-Following the SoftMAC reference (``softmac/engine/primitive/mesh.py``, itself after
-ManiSkill2; softmac_facts.md §3.3): the signed distance of a triangle mesh is sampled once
-on the host on a regular body-frame grid covering the bounding box plus a margin, with
-trimesh's closest-point query; default spacing ``dx = min(0.01, L/80)`` (``L`` the largest
-bounding-box extent) and margin ``max(3 dx, 0.01)``.  The sign (inside negative) is taken
-as trimesh's ``signed_distance`` does for points whose closest point lies strictly inside
-a triangle (the side of that triangle's plane); for the others (closest point on an edge
-or a vertex) we use the generalised winding number (Jacobson et al., SIGGRAPH 2013) instead
-of trimesh's ray casting, which is slower and fragile next to thin walls.  Normals are,
-by default, the exact distance gradient ``±(x − c)/|x − c|`` (``c`` the closest surface
-point), falling back to the closest face's normal on the surface; the reference's choice,
-the closest face's normal everywhere, is available as ``normals="face"``.  The gradient
-choice agrees with ``d`` (moving along ``n`` changes ``d`` at rate 1) and is continuous
-around convex edges and rims, where the closest face's normal jumps between faces.
-The lookup interpolates ``d`` and ``n`` trilinearly and renormalises ``n``.  Outside the
-sampled box there is **no contact**: ``d = NO_CONTACT_DISTANCE`` (1e10 m) and
-``n = R e_y`` with zero gradients.  Because the box extends at least ``margin ≥ 0.01 m``
-beyond the mesh, any contact threshold ``d̂ < 0.01 m`` (default 5e-3 m) never sees the
-jump at the box boundary.  Grids are cached as ``.npz`` (plain arrays, loaded with
-``allow_pickle=False``) named by the sha256 of the format version, vertices, faces,
-spacing, margin and normal mode, under ``$SOFTMAC_JAX_SDF_CACHE`` or
-``~/.cache/softmac_jax/sdf``.
+The signed distance of a triangle mesh is sampled once on the host on a regular
+body-frame grid covering the bounding box plus a margin (default spacing
+``dx = min(0.01, L/80)``, ``L`` the largest bounding-box extent, margin
+``max(3 dx, 0.01)``).  The sign (inside negative) is the side of the closest triangle's
+plane where the closest point lies strictly inside a triangle, and the generalised
+winding number (Jacobson et al., SIGGRAPH 2013) where it lies on an edge or a vertex.
+Normals are, by default, the exact distance gradient ``±(x − c)/|x − c|`` (``c`` the
+closest surface point), falling back to the closest face's normal on the surface; the
+closest face's normal everywhere is available as ``normals="face"``.  The gradient choice
+agrees with ``d`` (moving along ``n`` changes ``d`` at rate 1) and is continuous around
+convex edges and rims, where the closest face's normal jumps between faces.  The lookup
+interpolates ``d`` and ``n`` trilinearly and renormalises ``n``.  Outside the sampled box
+there is **no contact**: ``d = NO_CONTACT_DISTANCE`` (1e10 m) and ``n = R e_y`` with zero
+gradients.  Because the box extends at least ``margin ≥ 0.01 m`` beyond the mesh, any
+contact threshold ``d̂ < 0.01 m`` (default 5e-3 m) never sees the jump at the box
+boundary.  Grids are cached as ``.npz`` (plain arrays, loaded with ``allow_pickle=False``)
+named by the sha256 of the format version, vertices, faces, spacing, margin and normal
+mode, under ``$SOFTMAC_JAX_SDF_CACHE`` or ``~/.cache/softmac_jax/sdf``.
 
 References: C. Ericson, *Real-Time Collision Detection* (2005) §5.1 (closest points);
 I. Quílez, "2D/3D distance functions" (box, capsule, polygon SDFs); A. Jacobson,
@@ -89,9 +97,9 @@ from softmac_jax.types import pytree_dataclass, static_field
 
 #: Signed distance reported outside a mesh SDF's sampled box [m]: "no contact".
 NO_CONTACT_DISTANCE = 1e10
-#: Default contact threshold d̂ [m] (reference code, softmac_facts.md §2).
+#: Default contact threshold d̂ [m] (SoftMAC's value).
 DEFAULT_D_HAT = 5e-3
-#: Default softness β [1/m] of the blend s = min(exp(−β d), 1) (reference code).
+#: Default softness β [1/m] of the blend s = min(exp(−β d), 1) (SoftMAC's value).
 DEFAULT_SOFTNESS = 666.0
 #: Version tag hashed into mesh-SDF cache keys; bump when the grid algorithm changes.
 _CACHE_VERSION = "softmac_jax.sdf.v1"
@@ -450,6 +458,28 @@ class Capsule:
 
 
 @pytree_dataclass
+class Ellipsoid:
+    """Ellipsoid (3D) or ellipse (2D) centred on the body origin, semi-axes along the
+    body axes.  Closed-form approximate distance with exact sign (module docstring).
+
+    Attributes:
+      radii:  (dim,)  semi-axis lengths [m]
+      dim:    static, 2 or 3
+    """
+
+    radii: jax.Array
+    dim: int = static_field()
+
+    def local_sdf(self, x):
+        r = self.radii.astype(x.dtype)
+        k0 = safe_norm(x / r)
+        k1 = safe_norm(x / (r * r))
+        centre = k1 == 0
+        d = jnp.where(centre, -jnp.min(r), k0 * (k0 - 1.0) / jnp.where(centre, 1.0, k1))
+        return d, safe_normalize(x / (r * r), fallback=_unit(self.dim, 1, x))
+
+
+@pytree_dataclass
 class Cylinder:
     """Solid cylinder (3D) with its axis on body y, centred on the body origin.
 
@@ -592,7 +622,7 @@ class MeshSDF:
         return _trilinear_lookup(self, x)
 
 
-Shape = Union[HalfSpace, Box, Sphere, Capsule, Cylinder, Ring, OpenCup, Lathe, MeshSDF]
+Shape = Union[HalfSpace, Box, Sphere, Capsule, Ellipsoid, Cylinder, Ring, OpenCup, Lathe, MeshSDF]
 
 
 def _trilinear_lookup(grid: MeshSDF, x: jax.Array):
@@ -652,6 +682,18 @@ def capsule(radius, half_length, dim: int = 3) -> Capsule:
         half_length=_scalar(half_length, "half_length"),
         dim=_check_dim(dim),
     )
+
+
+def ellipsoid(radii) -> Ellipsoid:
+    """Ellipsoid of semi-axes radii (dim,) [m] along the body axes; dim = len(radii)
+    ∈ {2, 3} (an ellipse in 2D).  Approximate distance, exact sign (module docstring)."""
+    r = jnp.asarray(radii)
+    if r.ndim != 1:
+        raise ValueError(f"radii must be a vector (dim,), got shape {r.shape}")
+    dim = _check_dim(r.shape[0], field="len(radii)")
+    if not isinstance(r, jax.core.Tracer) and not bool(jnp.all(r > 0)):
+        raise ValueError(f"radii must be > 0, got {r}")
+    return Ellipsoid(radii=r * 1.0, dim=dim)
 
 
 def cylinder(radius, half_height) -> Cylinder:
@@ -1049,7 +1091,7 @@ def mesh_sdf(
       mesh:       trimesh.Trimesh, or a tuple (vertices (n, 3) [m], faces (m, 3))
       dx:         node spacing [m]; default min(0.01, L/80)
       margin:     extent beyond the bounding box [m]; default max(3 dx, 0.01)
-      normals:    "gradient" (default) or "face" (the reference's choice)
+      normals:    "gradient" (default) or "face" (closest face's normal everywhere)
       cache_dir:  directory of the .npz cache; default :func:`default_cache_dir`
       use_cache:  read/write the cache
       dtype:      dtype of the stored JAX arrays; default JAX's default float

@@ -596,3 +596,108 @@ def test_input_validation():
                          jnp.zeros((1, 2)))
     with pytest.raises(ValueError, match="wall"):
         sdf.thin_glass_profile(wall=0.2)
+
+
+# ---------------------------------------------------------------------------------------
+# ellipsoid: closed-form approximation with exact sign, its error bounds
+# ---------------------------------------------------------------------------------------
+
+ELLIPSOID_RADII = (0.1, 0.04, 0.07)  # r_max / r_min = 2.5
+
+
+def _ellipsoid_exact(r, x):
+    """Exact signed distance to the ellipsoid Σ x_i²/r_i² = 1 (numpy, float64).
+
+    The closest point is y_i = r_i² x_i / (r_i² + t) with the root t of
+    Σ (r_i x_i / (r_i² + t))² = 1: t > 0 outside, −r_min² < t < 0 inside (the root
+    nearest 0 on that side, which is the closest point for the points used here);
+    found by bisection to round-off.
+    """
+    r = np.asarray(r, np.float64)
+    out = []
+    for p in np.asarray(x, np.float64):
+        f = lambda t: np.sum((r * p / (r * r + t)) ** 2) - 1.0  # noqa: E731
+        k0 = np.linalg.norm(p / r)
+        lo, hi = (0.0, 1.0) if k0 > 1 else (-np.min(r * r) * (1 - 1e-15), 0.0)
+        while k0 > 1 and f(hi) > 0:
+            hi *= 2.0
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if f(mid) > 0 else (lo, mid)
+        y = r * r * p / (r * r + 0.5 * (lo + hi))
+        out.append(np.sign(k0 - 1.0) * np.linalg.norm(p - y))
+    return np.array(out)
+
+
+def _ellipsoid_probe_points(r, n, depth_frac, seed):
+    """Points at signed offsets s ∈ ±depth_frac·r_min along the outward surface normal."""
+    rng = _rng(seed)
+    u = rng.normal(size=(n, 3))
+    y = u / np.linalg.norm(u / r, axis=1, keepdims=True)  # on the surface
+    nrm = y / r**2
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    s = rng.uniform(-1.0, 1.0, (n, 1)) * depth_frac * np.min(r)
+    return y, nrm, y + s * nrm
+
+
+def test_ellipsoid_sign_and_surface_are_exact():
+    r = np.asarray(ELLIPSOID_RADII)
+    shape = sdf.ellipsoid(r)
+    y, nrm, _ = _ellipsoid_probe_points(r, N_PTS, 0.0, seed=21)
+    d, n = _eval(shape, y)
+    np.testing.assert_allclose(d, 0.0, atol=EXACT_ATOL)  # on the surface: zero
+    np.testing.assert_allclose(n, nrm, atol=EXACT_ATOL)  # the exact outward normal
+    grad = jax.vmap(jax.grad(lambda p: sdf.local_sdf(shape, p)[0]))(jnp.asarray(y))
+    np.testing.assert_allclose(grad, nrm, atol=NORMAL_GRAD_ATOL)  # ∇d = n on the surface
+    for scale, sign in ((0.5, -1), (0.999, -1), (1.001, 1), (3.0, 1)):
+        d, _ = _eval(shape, y * scale)
+        assert np.all(np.sign(d) == sign), scale
+
+
+def test_ellipsoid_error_bounds_vs_exact_distance():
+    """Documented bounds: r_min/r_max ≤ d/d* ≤ r_max/r_min everywhere, and
+    |d − d*| ≤ d*² r_max / (2 r_min²) for |d*| ≤ r_min/10."""
+    r = np.asarray(ELLIPSOID_RADII)
+    shape = sdf.ellipsoid(r)
+    ratio_lo, ratio_hi = r.min() / r.max(), r.max() / r.min()
+    for depth_frac, seed in ((0.9, 22), (0.1, 23), (0.01, 24)):  # deep inside/far out, near
+        _, _, x = _ellipsoid_probe_points(r, N_PTS, depth_frac, seed)
+        exact = _ellipsoid_exact(r, x)
+        d, _ = _eval(shape, x)
+        d = np.asarray(d)
+        assert np.all(np.sign(d) == np.sign(exact))
+        ratio = d / exact
+        assert np.all((ratio >= ratio_lo) & (ratio <= ratio_hi)), (ratio.min(), ratio.max())
+        if depth_frac <= 0.1:
+            assert np.all(np.abs(d - exact) <= exact**2 * r.max() / (2 * r.min() ** 2) + 1e-15)
+    far = jnp.asarray(_rng(25).normal(size=(N_PTS, 3)))  # up to ~10 r_max away
+    ratio = np.asarray(_eval(shape, far)[0]) / _ellipsoid_exact(r, far)
+    assert np.all((ratio >= ratio_lo) & (ratio <= ratio_hi))
+    sph = sdf.ellipsoid([0.1, 0.1, 0.1])  # a sphere: exact
+    np.testing.assert_allclose(_eval(sph, far)[0], _eval(sdf.sphere(0.1), far)[0], atol=EXACT_ATOL)
+
+
+def test_ellipsoid_gradients_and_centre():
+    """Gradients w.r.t. point, pose and radii match central differences; the centre
+    gives −r_min and NaN-free gradients; 2D ellipses work the same way."""
+    for radii in (ELLIPSOID_RADII, (0.1, 0.05)):
+        shape = sdf.ellipsoid(radii)
+        state = _random_state(shape.dim, seed=26)
+        x = sdf.to_world(state, _sample_points(shape, seed=27))
+        _check_gradients(shape, state, x)
+        centre = jnp.zeros((N_PTS, shape.dim))
+        d, n = _eval(shape, centre)
+        np.testing.assert_allclose(d, -min(radii), atol=EXACT_ATOL)
+        for leaf in jax.tree.leaves((d, n, _derivs(shape, _identity(shape.dim), centre))):
+            assert np.all(np.isfinite(leaf))
+    x3 = _sample_points(sdf.ellipsoid(ELLIPSOID_RADII), seed=28)
+    st3 = sdf.ColliderState.create(jnp.zeros(3))
+    _assert_value_jacobian(lambda z: sdf.collider_sdf(sdf.ellipsoid(z), st3, x3)[0], jnp.asarray(ELLIPSOID_RADII))
+
+
+def test_ellipsoid_validation():
+    with pytest.raises(ValueError, match="radii"):
+        sdf.ellipsoid([0.1, 0.0, 0.1])
+    with pytest.raises(ValueError, match="len\\(radii\\)"):
+        sdf.ellipsoid([0.1, 0.1, 0.1, 0.1])
+    assert sdf.ellipsoid([1, 2, 3]).radii.dtype == jnp.zeros(()).dtype  # JAX's default float
