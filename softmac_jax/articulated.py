@@ -2,7 +2,7 @@
 
 The rigid side of SoftMAC (paper §IV, eqs. 7–11): kinematic trees of links
 connected by hinge, slide, ball and free joints, driven by generalized forces
-(actuators) and by an external wrench per link (the MPM reaction force).
+(actuators) and by an external load per link (the MPM reaction force).
 
 Algorithm (per step, all quantities in the world frame):
 
@@ -11,8 +11,8 @@ Algorithm (per step, all quantities in the world frame):
    anchor; a free joint sets the body pose directly).
 2. Spatial (6-D, ``[angular; linear]``) quantities are expressed about the
    centre of mass of each kinematic tree, as MuJoCo does (``subtree_com`` of
-   the tree root).  About the world origin float32 loses about three digits
-   on a free body far from the origin.
+   the tree root), which keeps float32 accurate on bodies far from the world
+   origin.
 3. Mass matrix by the composite-rigid-body algorithm (Featherstone, *Rigid
    Body Dynamics Algorithms*, 2008, ch. 6), written densely: composite
    inertias are subtree sums of link inertias, and
@@ -27,8 +27,8 @@ Algorithm (per step, all quantities in the world frame):
 5. Generalized forces: joint springs and damping, actuators in MuJoCo's affine
    form ``f = (g0 + g1 l + g2 l̇) u + b0 + b1 l + b2 l̇`` (motor, position
    and velocity servos) with control and force ranges, joint limits as a
-   smooth one-sided penalty, and the external wrench mapped through the link
-   Jacobians.
+   smooth one-sided penalty, and the external load ``f_ext`` mapped through
+   the link Jacobians.
 6. ``M q̈ = f`` solved by a dense Cholesky (n_v ≤ ~20), then semi-implicit
    Euler: ``q̇' = q̇ + dt q̈``, ``q' = q ⊕ dt q̇'`` (quaternions integrated with
    the exponential map in the body frame).
@@ -43,25 +43,50 @@ Integrators (static ``model.integrator``):
   where explicit Euler diverges.
 * ``"explicit"``: ``M q̈ = f``.
 
-Coupling interface (what MPM contact reads and writes):
+Contract (the same for every engine of the package):
 
-* :func:`link_states` ``(model, state) -> LinkStates``: each link's pose,
-  centre of mass, linear velocity of the centre of mass and angular velocity,
-  world frame, for the state *after* integration.
-  :func:`point_velocity` gives the rigid velocity at any world point.
-* ``wrench`` argument of :func:`step`: ``(n_body, 6)`` ``[force (N), torque
-  (N·m)]`` per link in the world frame, the force acting at the link's centre
-  of mass and the torque about it (MuJoCo ``xfrc_applied``).  MPM contact
-  produces exactly this (force and torque about the COM, averaged over the MPM
-  substeps of one rigid step).
+* :func:`step` ``(model, state, action=None, f_ext=None) -> state``:
 
-The model splits into static topology (hashable, recompiles when changed) and
-:class:`ArticulatedParams`, a pytree of every physical number (masses,
-inertias, geometry, damping, gains, limits, gravity, dt) that ``jax.grad`` can
-differentiate; see :func:`get_params` / :func:`apply_params`.
+  - ``action``: ``(n_u,)`` actuator controls (motor force/torque [N or N·m],
+    or servo target [m or rad], per actuator; None: zeros);
+  - ``f_ext``: ``(n_body, 6)`` external load per link, world frame,
+    ``[force (N), torque (N·m) about the link's centre of mass]`` (MuJoCo
+    ``xfrc_applied``; None: zeros).
+
+* :func:`step_with_info` also returns the :class:`Dynamics` terms.
+* :func:`rollout` scans :func:`step` with a gradient-checkpoint policy
+  (:func:`softmac_jax.scan.checkpointed_scan`) and returns
+  ``(final_state, observations)``.
+* :func:`get_params` / :func:`apply_params`: the differentiable
+  :class:`ArticulatedParams` (masses, inertias, geometry, damping, gains,
+  limits, geom poses and friction, gravity, dt), for ``jax.grad``/optax.
+
+Collision geometry (what MPM contact reads and writes).  Each link carries
+collision geoms, MJX-style arrays: owning link (static), pose in the link
+frame (``params.geom_pos``, ``params.geom_quat``), an :mod:`softmac_jax.sdf`
+shape (``model.geom_shape``) and a friction coefficient
+(``params.geom_friction``).
+
+* :func:`geom_poses` gives each geom's world frame (MuJoCo
+  ``geom_xpos``/``geom_xmat``).
+* :func:`geom_states` gives one :class:`softmac_jax.sdf.ColliderState` per
+  geom: position = the geom's world origin, velocity = the velocity of that
+  point, angular velocity = the link's (world frame).  Geoms of MuJoCo types
+  whose axis is z (capsule, cylinder, the plane's normal) are rotated into
+  the sdf convention (axis +y) by :data:`SHAPE_FRAME_QUAT`.
+* :func:`geom_colliders` gives the matching :class:`softmac_jax.sdf.Collider`
+  tuple.
+* :func:`geom_wrenches_to_f_ext` turns one reaction per geom, ``[force (N),
+  torque (N·m) about the geom's collider position]``, into the ``f_ext`` of
+  :func:`step` (torque about each link's COM).  This is the one place where
+  a torque changes its reference point.
 
 Links are numbered ``0 .. n_body-1`` in topological order (parents first);
-MuJoCo's world body is not a link (parent index ``-1``).
+MuJoCo's world body is not a link (parent index ``-1``); a geom fixed in the
+world has owning link ``-1``.  Models are built by
+:func:`softmac_jax.articulated_build.build_model` (programmatic) or
+:mod:`softmac_jax.mjcf` (MJCF/URDF through MuJoCo's compiler).  World frame
+y-up: the builder's default gravity is ``(0, -9.81, 0)``.
 """
 
 from __future__ import annotations
@@ -73,14 +98,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from softmac_jax import sdf
+from softmac_jax.scan import checkpointed_scan
 from softmac_jax.types import pytree_dataclass, static_field
 
 # MuJoCo's mjtJoint numbering.
 FREE, BALL, SLIDE, HINGE = 0, 1, 2, 3
-_JOINT_NAMES = {"free": FREE, "ball": BALL, "slide": SLIDE, "hinge": HINGE}
-_NQ = {FREE: 7, BALL: 4, SLIDE: 1, HINGE: 1}
-_NV = {FREE: 6, BALL: 3, SLIDE: 1, HINGE: 1}
+#: Joint type names (as in MJCF) -> type ids.
+JOINT_TYPES = {"free": FREE, "ball": BALL, "slide": SLIDE, "hinge": HINGE}
+#: Number of position coordinates per joint type.
+JOINT_NQ = {FREE: 7, BALL: 4, SLIDE: 1, HINGE: 1}
+#: Number of velocity coordinates (DoFs) per joint type.
+JOINT_NV = {FREE: 6, BALL: 3, SLIDE: 1, HINGE: 1}
 INTEGRATORS = ("euler", "implicit_pd", "explicit")
+#: Geom types: MuJoCo's (sizes in MuJoCo's convention) and "sdf" (any
+#: :mod:`softmac_jax.sdf` shape, placed with the geom frame as its body frame).
+GEOM_TYPES = ("plane", "sphere", "capsule", "ellipsoid", "cylinder", "box", "mesh", "sdf")
+#: Geom types whose MuJoCo axis (capsule, cylinder) or normal (plane) is the
+#: geom's +z, where the sdf shape's is +y: their collider frame is the geom
+#: frame rotated by :data:`SHAPE_FRAME_QUAT`.
+Z_AXIS_GEOM_TYPES = ("plane", "capsule", "cylinder")
+#: (w, x, y, z) rotation of +90° about x, taking the sdf shape's +y to the
+#: geom's +z: collider orientation = geom orientation ⊗ SHAPE_FRAME_QUAT.
+SHAPE_FRAME_QUAT = (float(np.cos(np.pi / 4)), float(np.sin(np.pi / 4)), 0.0, 0.0)
 
 
 # ----------------------------------------------------------------------------
@@ -116,8 +156,13 @@ class ArticulatedParams:
       actuator_bias:       (n_u, 3)     affine bias parameters
       actuator_ctrlrange:  (n_u, 2)     control clamp
       actuator_forcerange: (n_u, 2)     force clamp [N or N·m]
+      geom_pos:            (n_geom, 3)  geom origin in its link's frame [m]
+      geom_quat:           (n_geom, 4)  geom orientation in its link's frame
+      geom_friction:       (n_geom,)    Coulomb friction coefficient μ [-]
       gravity:             (3,)         [m/s²]
       dt:                  ()           time step [s]
+
+    A geom fixed in the world (owning link -1) has its pose in the world frame.
     """
 
     body_pos: jax.Array
@@ -143,16 +188,19 @@ class ArticulatedParams:
     actuator_bias: jax.Array
     actuator_ctrlrange: jax.Array
     actuator_forcerange: jax.Array
+    geom_pos: jax.Array
+    geom_quat: jax.Array
+    geom_friction: jax.Array
     gravity: jax.Array
     dt: jax.Array
 
 
 @pytree_dataclass
 class ArticulatedModel:
-    """Static topology plus the parameter pytree.
+    """Static topology, collision geoms and the parameter pytree.
 
     Attributes:
-      n_body, n_joint, n_q, n_v, n_u:  counts (static).
+      n_body, n_joint, n_q, n_v, n_u, n_geom:  counts (static).
       body_parent:   (n_body,) parent link, -1 for the world (static).
       body_names:    (n_body,) names (static).
       jnt_type:      (n_joint,) FREE/BALL/SLIDE/HINGE (static).
@@ -164,6 +212,11 @@ class ArticulatedModel:
       actuator_dof:  (n_u,) driven DoF (static).
       actuator_ctrllimited, actuator_forcelimited: (n_u,) flags (static).
       integrator:    "euler", "implicit_pd" or "explicit" (static).
+      geom_body:     (n_geom,) owning link, -1 for a geom fixed in the world (static).
+      geom_type:     (n_geom,) one of :data:`GEOM_TYPES` (static).
+      geom_names:    (n_geom,) names (static).
+      geom_shape:    (n_geom,) tuple of :mod:`softmac_jax.sdf` shapes in the sdf
+                     convention (dynamic sizes [m]); see :func:`geom_states`.
       params:        :class:`ArticulatedParams` (dynamic).
     """
 
@@ -185,6 +238,11 @@ class ArticulatedModel:
     actuator_forcelimited: tuple = static_field()
     integrator: str = static_field()
     params: ArticulatedParams = None  # type: ignore[assignment]
+    n_geom: int = static_field(default=0)
+    geom_body: tuple = static_field(default=())
+    geom_type: tuple = static_field(default=())
+    geom_names: tuple = static_field(default=())
+    geom_shape: tuple = ()
 
     @property
     def dtype(self):
@@ -195,6 +253,12 @@ class ArticulatedModel:
         if name not in self.body_names:
             raise ValueError(f"body_names: no link named {name!r} (have {self.body_names})")
         return self.body_names.index(name)
+
+    def geom_index(self, name: str) -> int:
+        """Index of the geom called ``name``."""
+        if name not in self.geom_names:
+            raise ValueError(f"geom_names: no geom named {name!r} (have {self.geom_names})")
+        return self.geom_names.index(name)
 
 
 @pytree_dataclass
@@ -265,7 +329,7 @@ class Dynamics:
       qfrc_passive:   (n_v,) springs and damping
       qfrc_actuator:  (n_v,) actuators
       qfrc_limit:     (n_v,) joint-limit penalty
-      qfrc_applied:   (n_v,) external wrench
+      qfrc_applied:   (n_v,) external load f_ext
       kp:             (n_v,) −∂f/∂q of actuators + limits (diagonal)
       kv:             (n_v,) −∂f/∂q̇ of actuators + limits (diagonal)
     """
@@ -303,12 +367,12 @@ class _Topo:
 @functools.lru_cache(maxsize=64)
 def _topo(body_parent: tuple, jnt_type: tuple, jnt_body: tuple, jnt_dofadr: tuple) -> _Topo:
     nb, nj = len(body_parent), len(jnt_type)
-    nv = sum(_NV[t] for t in jnt_type)
+    nv = sum(JOINT_NV[t] for t in jnt_type)
     dof_body = np.zeros(nv, int)
     dof_joint = np.zeros(nv, int)
     dof_local = np.zeros(nv, int)
     for j in range(nj):
-        for k in range(_NV[jnt_type[j]]):
+        for k in range(JOINT_NV[jnt_type[j]]):
             dof_body[jnt_dofadr[j] + k] = jnt_body[j]
             dof_joint[jnt_dofadr[j] + k] = j
             dof_local[jnt_dofadr[j] + k] = k
@@ -778,7 +842,7 @@ def limit_force(model: ArticulatedModel, q: jax.Array, qd: jax.Array, mass_diag:
     return _put(n, da, f), _put(n, da, k * g), _put(n, da, d * g)
 
 
-def actuator_force(model: ArticulatedModel, q: jax.Array, qd: jax.Array, ctrl: jax.Array):
+def actuator_force(model: ArticulatedModel, q: jax.Array, qd: jax.Array, action: jax.Array):
     """Actuator generalized forces (MuJoCo affine gain/bias, joint transmission).
 
     Returns:
@@ -794,7 +858,7 @@ def actuator_force(model: ArticulatedModel, q: jax.Array, qd: jax.Array, ctrl: j
     qadr = np.array([dof_to_q[d] for d in dof], int)
     gear = p.actuator_gear
     length, vel = gear * _take(q, qadr), gear * _take(qd, dof)
-    u = ctrl
+    u = action
     cl = np.array(model.actuator_ctrllimited)
     if cl.any():
         lo, hi = p.actuator_ctrlrange[:, 0], p.actuator_ctrlrange[:, 1]
@@ -820,15 +884,15 @@ def actuator_force(model: ArticulatedModel, q: jax.Array, qd: jax.Array, ctrl: j
 # ----------------------------------------------------------------------------
 
 
-def _check_inputs(model, ctrl, wrench):
+def _check_inputs(model, action, f_ext):
     dtype = model.dtype
-    if ctrl is None:
-        ctrl = jnp.zeros((model.n_u,), dtype)
-    elif jnp.shape(ctrl) != (model.n_u,):
-        raise ValueError(f"ctrl: expected shape ({model.n_u},), got {jnp.shape(ctrl)}")
-    if wrench is not None and jnp.shape(wrench) != (model.n_body, 6):
-        raise ValueError(f"wrench: expected shape ({model.n_body}, 6), got {jnp.shape(wrench)}")
-    return ctrl, wrench
+    if action is None:
+        action = jnp.zeros((model.n_u,), dtype)
+    elif jnp.shape(action) != (model.n_u,):
+        raise ValueError(f"action: expected shape ({model.n_u},), got {jnp.shape(action)}")
+    if f_ext is not None and jnp.shape(f_ext) != (model.n_body, 6):
+        raise ValueError(f"f_ext: expected shape ({model.n_body}, 6), got {jnp.shape(f_ext)}")
+    return action, f_ext
 
 
 def _check_state(model, state):
@@ -838,7 +902,7 @@ def _check_state(model, state):
         raise ValueError(f"state.qd: expected shape ({model.n_v},), got {jnp.shape(state.qd)}")
 
 
-def _rigid_terms(model, kin, qd, wrench):
+def _rigid_terms(model, kin, qd, f_ext):
     """Mass matrix, ``qfrc_bias`` and ``qfrc_applied`` (dense CRBA + RNEA)."""
     p, topo = model.params, _topology(model)
     dtype = model.dtype
@@ -863,9 +927,9 @@ def _rigid_terms(model, kin, qd, wrench):
     iv = _mv(cinert, cvel)
     cfrc = _mv(cinert, cacc) + _cross_force(cvel, iv)
     qfrc_bias = jnp.sum(cdof * _take(_lin(subtree, cfrc), dof_body), axis=-1)
-    if wrench is None:
+    if f_ext is None:
         return mass, qfrc_bias, jnp.zeros_like(qfrc_bias)
-    force, torque = wrench[:, :3], wrench[:, 3:]
+    force, torque = f_ext[:, :3], f_ext[:, 3:]
     fext = jnp.concatenate([torque + _cross(kin.xipos - c, force), force], -1)
     qfrc_applied = jnp.sum(cdof * _take(_lin(subtree, fext), dof_body), axis=-1)
     return mass, qfrc_bias, qfrc_applied
@@ -879,28 +943,28 @@ def mass_matrix(model: ArticulatedModel, q: jax.Array) -> jax.Array:
 def dynamics(
     model: ArticulatedModel,
     state: ArticulatedState,
-    ctrl: jax.Array | None = None,
-    wrench: jax.Array | None = None,
+    action: jax.Array | None = None,
+    f_ext: jax.Array | None = None,
 ) -> Dynamics:
     """All force terms and the explicit ``q̈`` at ``state`` (MuJoCo ``mj_forward``).
 
     Args:
       model: the model.
       state: positions and velocities.
-      ctrl: (n_u,) actuator controls (None: zeros).
-      wrench: (n_body, 6) ``[force N, torque N·m]`` per link, world frame,
-        force at the COM (MuJoCo ``xfrc_applied``; None: zeros).
+      action: (n_u,) actuator controls (None: zeros).
+      f_ext: (n_body, 6) ``[force N, torque N·m about the COM]`` per link,
+        world frame (MuJoCo ``xfrc_applied``; None: zeros).
 
     Returns:
       :class:`Dynamics`.
     """
     _check_state(model, state)
-    ctrl, wrench = _check_inputs(model, ctrl, wrench)
+    action, f_ext = _check_inputs(model, action, f_ext)
     q, qd = state.q, state.qd
     kin = kinematics(model, q)
-    mass, bias, applied = _rigid_terms(model, kin, qd, wrench)
+    mass, bias, applied = _rigid_terms(model, kin, qd, f_ext)
     passive = passive_force(model, q, qd)
-    act, kp_a, kv_a = actuator_force(model, q, qd, ctrl)
+    act, kp_a, kv_a = actuator_force(model, q, qd, action)
     lim, kp_l, kv_l = limit_force(model, q, qd, _diag(mass))
     total = passive + act + lim + applied - bias
     qacc = _solve(mass, total)
@@ -941,30 +1005,20 @@ def integrate_pos(model: ArticulatedModel, q: jax.Array, qd: jax.Array, dt) -> j
     return jnp.concatenate(pieces) if pieces else q
 
 
-def step(
+def step_with_info(
     model: ArticulatedModel,
     state: ArticulatedState,
-    ctrl: jax.Array | None = None,
-    wrench: jax.Array | None = None,
-) -> ArticulatedState:
-    """Advance one time step ``model.params.dt`` (semi-implicit Euler).
+    action: jax.Array | None = None,
+    f_ext: jax.Array | None = None,
+) -> tuple[ArticulatedState, Dynamics]:
+    """:func:`step` plus the :class:`Dynamics` terms at the start of the step.
 
-    Args:
-      model: the model.
-      state: current state.
-      ctrl: (n_u,) actuator controls (None: zeros).
-      wrench: (n_body, 6) external wrench per link, world frame ``[force at
-        the COM (N), torque about the COM (N·m)]`` (None: zeros).
-
-    Returns:
-      The next :class:`ArticulatedState`.
-
-    Raises:
-      ValueError: ctrl, wrench or state with the wrong shape.
+    ``Dynamics.qacc`` is the explicit acceleration (MuJoCo's ``qacc``); the
+    step itself uses the integrator's (semi-)implicit solve.
     """
     p = model.params
     dt = p.dt
-    dyn = dynamics(model, state, ctrl, wrench)
+    dyn = dynamics(model, state, action, f_ext)
     mass = dyn.mass_matrix
     eye = jnp.eye(model.n_v, dtype=model.dtype)
     force = dyn.qfrc_passive + dyn.qfrc_actuator + dyn.qfrc_limit - dyn.qfrc_bias + dyn.qfrc_applied
@@ -977,34 +1031,87 @@ def step(
     else:
         qacc = dyn.qacc
     qd = state.qd + dt * qacc
-    return ArticulatedState(q=integrate_pos(model, state.q, qd, dt), qd=qd)
+    return ArticulatedState(q=integrate_pos(model, state.q, qd, dt), qd=qd), dyn
+
+
+def step(
+    model: ArticulatedModel,
+    state: ArticulatedState,
+    action: jax.Array | None = None,
+    f_ext: jax.Array | None = None,
+) -> ArticulatedState:
+    """Advance one time step ``model.params.dt`` (semi-implicit Euler).
+
+    Args:
+      model: the model.
+      state: current state.
+      action: (n_u,) actuator controls, one per actuator: a motor's force or
+        torque [N or N·m], a position servo's target [m or rad], a velocity
+        servo's target [m/s or rad/s] (None: zeros).
+      f_ext: (n_body, 6) external load per link, world frame, ``[force (N)
+        acting at the COM, torque (N·m) about the COM]`` (None: zeros).  Loads
+        given at a geom's collider position (contact reactions) convert with
+        :func:`geom_wrenches_to_f_ext`.
+
+    Returns:
+      The next :class:`ArticulatedState`.
+
+    Raises:
+      ValueError: action, f_ext or state with the wrong shape.
+    """
+    return step_with_info(model, state, action, f_ext)[0]
+
+
+def _rollout_length(actions, f_ext, n_steps):
+    lengths = {name: jnp.shape(x)[0] for name, x in (("actions", actions), ("f_ext", f_ext)) if x is not None}
+    if n_steps is None:
+        if not lengths:
+            raise ValueError("n_steps: required when actions and f_ext are both None")
+        n_steps = next(iter(lengths.values()))
+    for name, t in lengths.items():
+        if t != n_steps:
+            raise ValueError(f"{name}: leading axis {t} differs from n_steps {n_steps} ({lengths})")
+    return int(n_steps)
 
 
 def rollout(
     model: ArticulatedModel,
     state: ArticulatedState,
-    ctrls: jax.Array,
-    wrenches: jax.Array | None = None,
-    checkpoint: bool = False,
+    actions: jax.Array | None = None,
+    f_ext: jax.Array | None = None,
+    n_steps: int | None = None,
+    *,
+    checkpoint="none",
+    observe=None,
 ):
-    """``lax.scan`` of :func:`step` over ``T`` steps (not jitted: callers jit).
+    """:func:`step` scanned over ``T`` steps (not jitted: callers jit).
 
     Args:
-      ctrls: (T, n_u) controls per step (n_u may be 0).
-      wrenches: (T, n_body, 6) external wrenches per step or None.
-      checkpoint: rematerialise each step in the backward pass.
+      model: the model.
+      state: initial state.
+      actions: (T, n_u) controls per step, or None (zeros).
+      f_ext: (T, n_body, 6) external loads per step (see :func:`step`), or None.
+      n_steps: T; defaults to the leading axis of ``actions``/``f_ext``.
+      checkpoint: gradient-checkpoint policy of
+        :func:`softmac_jax.scan.checkpointed_scan`: "none", "step", an int K
+        or "sqrt".
+      observe: ``observe(state) -> pytree`` recorded after every step (e.g.
+        ``lambda s: s`` for the whole trajectory); None records nothing.
 
     Returns:
-      (final state, stacked states with a leading (T,) axis).
+      (final state, observations stacked with a leading (T,) axis, or None).
+
+    Raises:
+      ValueError: inconsistent lengths, or n_steps missing with no inputs.
     """
-    fn = jax.checkpoint(step, static_argnums=()) if checkpoint else step
+    n = _rollout_length(actions, f_ext, n_steps)
 
     def body(s, xs):
-        u, w = xs
-        s = fn(model, s, u, w)
-        return s, s
+        a, f = xs
+        s = step(model, s, a, f)
+        return s, (None if observe is None else observe(s))
 
-    return jax.lax.scan(body, state, (ctrls, wrenches))
+    return checkpointed_scan(body, state, (actions, f_ext), n, checkpoint)
 
 
 # ----------------------------------------------------------------------------
@@ -1041,6 +1148,169 @@ def point_velocity(links: LinkStates, body, points: jax.Array) -> jax.Array:
       (..., 3) velocities [m/s].
     """
     return links.vel[body] + _cross(links.ang_vel[body], points - links.com[body])
+
+
+# ----------------------------------------------------------------------------
+# Collision geoms
+# ----------------------------------------------------------------------------
+
+
+def _link_frames(model, x):
+    """(xpos, xmat, links or None) of every link from q, a state or LinkStates."""
+    if isinstance(x, LinkStates):
+        return x.pos, x.rot, x
+    if isinstance(x, ArticulatedState):
+        links = link_states(model, x)
+        return links.pos, links.rot, links
+    kin = kinematics(model, jnp.asarray(x, model.dtype))
+    return kin.xpos, kin.xmat, None
+
+
+def _as_links(model, state_or_links) -> LinkStates:
+    if isinstance(state_or_links, LinkStates):
+        return state_or_links
+    if isinstance(state_or_links, ArticulatedState):
+        return link_states(model, state_or_links)
+    raise TypeError(f"state_or_links: expected ArticulatedState or LinkStates, got {type(state_or_links).__name__}")
+
+
+def _geom_index(model):
+    """Static (owning link clipped to >= 0, attached-to-a-link mask) per geom."""
+    body = np.array(model.geom_body, int).reshape(-1)
+    return np.maximum(body, 0), body >= 0
+
+
+def _geom_world(model, xpos, xmat):
+    """World origin (n_geom, 3) and rotation (n_geom, 3, 3) of every geom."""
+    p = model.params
+    b, attached = _geom_index(model)
+    local = _quat_to_mat(_normalize4(p.geom_quat))
+    lrot = _take(xmat, b)
+    pos = jnp.where(attached[:, None], _take(xpos, b) + _mv(lrot, p.geom_pos), p.geom_pos)
+    rot = jnp.where(attached[:, None, None], _mm(lrot, local), local)
+    return pos, rot
+
+
+def geom_poses(model: ArticulatedModel, q_or_state) -> tuple[jax.Array, jax.Array]:
+    """World pose of every geom in MuJoCo's geom frame (``geom_xpos``, ``geom_xmat``).
+
+    Args:
+      model: the model.
+      q_or_state: (n_q,) positions, an :class:`ArticulatedState` or
+        :class:`LinkStates`.
+
+    Returns:
+      pos (n_geom, 3) geom origins [m] and rot (n_geom, 3, 3) geom-to-world
+      rotations (columns: the geom's axes), world frame.  This is the geom
+      frame, without the sdf shape-frame rotation of :func:`geom_states`.
+    """
+    dtype = model.dtype
+    if model.n_geom == 0:
+        return jnp.zeros((0, 3), dtype), jnp.zeros((0, 3, 3), dtype)
+    xpos, xmat, _ = _link_frames(model, q_or_state)
+    return _geom_world(model, xpos, xmat)
+
+
+def geom_states(model: ArticulatedModel, state_or_links) -> tuple:
+    """One :class:`softmac_jax.sdf.ColliderState` per geom (the contact input).
+
+    * ``position``: the geom's world origin [m] (MuJoCo ``geom_xpos``), the
+      collider's reference point;
+    * ``orientation``: the sdf shape's body frame, ``q_geom ⊗ q_s`` with
+      ``q_s`` = :data:`SHAPE_FRAME_QUAT` for the types in
+      :data:`Z_AXIS_GEOM_TYPES` (the shape's +y axis/normal along the geom's
+      +z), else identity;
+    * ``velocity``: the velocity of the geom's origin [m/s], world frame;
+    * ``angular_velocity``: the owning link's angular velocity [rad/s], world
+      frame (zero for geoms fixed in the world).
+
+    Args:
+      model: the model.
+      state_or_links: an :class:`ArticulatedState` or its :func:`link_states`
+        (pass the same ``LinkStates`` to :func:`geom_wrenches_to_f_ext`).
+
+    Returns:
+      tuple of n_geom :class:`~softmac_jax.sdf.ColliderState`.
+    """
+    if model.n_geom == 0:
+        return ()
+    links = _as_links(model, state_or_links)
+    p = model.params
+    b, attached = _geom_index(model)
+    pos, _ = _geom_world(model, links.pos, links.rot)
+    fix = np.array([SHAPE_FRAME_QUAT if t in Z_AXIS_GEOM_TYPES else (1.0, 0.0, 0.0, 0.0) for t in model.geom_type])
+    q_geom = _quat_mul(_normalize4(p.geom_quat), jnp.asarray(fix, p.geom_quat.dtype))
+    quat = jnp.where(attached[:, None], _quat_mul(_take(links.quat, b), q_geom), q_geom)
+    ang = jnp.where(attached[:, None], _take(links.ang_vel, b), 0.0)
+    vel = _take(links.vel, b) + _cross(ang, pos - _take(links.com, b))
+    vel = jnp.where(attached[:, None], vel, 0.0)
+    return tuple(
+        sdf.ColliderState(position=pos[i], orientation=quat[i], velocity=vel[i], angular_velocity=ang[i])
+        for i in range(model.n_geom)
+    )
+
+
+def geom_colliders(
+    model: ArticulatedModel, d_hat=sdf.DEFAULT_D_HAT, softness=sdf.DEFAULT_SOFTNESS
+) -> tuple:
+    """One :class:`softmac_jax.sdf.Collider` per geom: its shape and friction
+    (``params.geom_friction``), with contact threshold ``d_hat`` [m] and
+    softness ``softness`` [1/m] (scalars, the same for every geom)."""
+    dtype = model.dtype
+    return tuple(
+        sdf.Collider.create(
+            model.geom_shape[i],
+            model.params.geom_friction[i],
+            jnp.asarray(d_hat, dtype),
+            jnp.asarray(softness, dtype),
+        )
+        for i in range(model.n_geom)
+    )
+
+
+def geom_wrenches_to_f_ext(model: ArticulatedModel, state_or_links, reactions) -> jax.Array:
+    """Per-geom reactions → the per-link ``f_ext`` of :func:`step`.
+
+    The one place where a torque moves between reference points: geom ``g``
+    of link ``b`` with reaction ``[F_g, τ_g]`` (torque about the geom's
+    collider position ``p_g``, :func:`geom_states`) adds ``F_g`` to the
+    link's force and ``τ_g + (p_g − c_b) × F_g`` to its torque about the
+    link's centre of mass ``c_b``.  Reactions on geoms fixed in the world are
+    dropped (the world does not move).
+
+    Args:
+      model: the model.
+      state_or_links: the :class:`ArticulatedState` or :class:`LinkStates`
+        the geoms were posed with (:func:`geom_states`).
+      reactions: n_geom entries of shape (6,) ``[force N, torque N·m]``,
+        world frame (a tuple, as contact returns them, or an (n_geom, 6) array).
+
+    Returns:
+      (n_body, 6) ``[force N, torque N·m about the COM]`` per link, world frame.
+
+    Raises:
+      ValueError: wrong number or shape of reactions.
+    """
+    if isinstance(reactions, (tuple, list)):
+        if len(reactions) != model.n_geom:
+            raise ValueError(f"reactions: expected {model.n_geom} entries (one per geom), got {len(reactions)}")
+        for i, r in enumerate(reactions):
+            if jnp.shape(r) != (6,):
+                raise ValueError(f"reactions[{i}]: expected shape (6,), got {jnp.shape(r)}")
+        reactions = jnp.stack(reactions) if reactions else jnp.zeros((0, 6), model.dtype)
+    r = jnp.asarray(reactions)
+    if r.shape != (model.n_geom, 6):
+        raise ValueError(f"reactions: expected shape ({model.n_geom}, 6), got {r.shape}")
+    links = _as_links(model, state_or_links)
+    if model.n_geom == 0:
+        return jnp.zeros((model.n_body, 6), links.pos.dtype)
+    b, attached = _geom_index(model)
+    pos, _ = _geom_world(model, links.pos, links.rot)
+    force = r[:, :3]
+    torque = r[:, 3:] + _cross(pos - _take(links.com, b), force)
+    sel = np.zeros((model.n_body, model.n_geom))
+    sel[b[attached], np.flatnonzero(attached)] = 1.0
+    return _lin(sel, jnp.concatenate([force, torque], -1))
 
 
 def energy(model: ArticulatedModel, state: ArticulatedState):
@@ -1083,8 +1353,9 @@ def apply_params(model: ArticulatedModel, params: ArticulatedParams) -> Articula
 
 
 def cast(model: ArticulatedModel, dtype) -> ArticulatedModel:
-    """``model`` with every parameter cast to ``dtype``."""
-    return model.replace(params=jax.tree.map(lambda x: jnp.asarray(x, dtype), model.params))
+    """``model`` with every parameter and geom shape size cast to ``dtype``."""
+    to = functools.partial(jax.tree.map, lambda x: jnp.asarray(x, dtype))
+    return model.replace(params=to(model.params), geom_shape=to(model.geom_shape))
 
 
 def without_limits(model: ArticulatedModel) -> ArticulatedModel:
@@ -1099,22 +1370,12 @@ def with_integrator(model: ArticulatedModel, integrator: str) -> ArticulatedMode
     return model.replace(integrator=integrator)
 
 
-# Host-side specs and the builder live in articulated_build (re-exported here).
-from softmac_jax.articulated_build import (  # noqa: E402
-    ActuatorSpec,
-    BodySpec,
-    JointSpec,
-    build_model,
-    motor,
-    position_servo,
-    velocity_servo,
-)
-
 __all__ = [
-    "FREE", "BALL", "SLIDE", "HINGE", "INTEGRATORS",
+    "FREE", "BALL", "SLIDE", "HINGE", "JOINT_TYPES", "JOINT_NQ", "JOINT_NV", "INTEGRATORS",
+    "GEOM_TYPES", "Z_AXIS_GEOM_TYPES", "SHAPE_FRAME_QUAT",
     "ArticulatedParams", "ArticulatedModel", "ArticulatedState", "LinkStates", "Kinematics", "Dynamics",
-    "BodySpec", "JointSpec", "ActuatorSpec", "motor", "position_servo", "velocity_servo", "build_model",
     "kinematics", "mass_matrix", "dynamics", "passive_force", "actuator_force", "limit_force", "limit_stiffness",
-    "integrate_pos", "step", "rollout", "link_states", "point_velocity", "energy", "init_state",
+    "integrate_pos", "step", "step_with_info", "rollout", "link_states", "point_velocity",
+    "geom_poses", "geom_states", "geom_colliders", "geom_wrenches_to_f_ext", "energy", "init_state",
     "get_params", "apply_params", "cast", "without_limits", "with_integrator",
 ]

@@ -1,11 +1,23 @@
 """Host-side model description and builder for :mod:`softmac_jax.articulated`.
 
 Plain Python/numpy (nothing traced, no mujoco): :class:`BodySpec`,
-:class:`JointSpec`, :class:`ActuatorSpec` describe links, joints and
-actuators; :func:`build_model` validates them and produces an
-:class:`~softmac_jax.articulated.ArticulatedModel`.  :mod:`softmac_jax.mjcf`
-fills the same specs from a compiled MuJoCo model.  Re-exported by
-:mod:`softmac_jax.articulated`.
+:class:`JointSpec`, :class:`ActuatorSpec` and :class:`GeomSpec` describe
+links, joints, actuators and collision geoms; :func:`build_model` validates
+them and produces an :class:`~softmac_jax.articulated.ArticulatedModel`.
+:mod:`softmac_jax.mjcf` fills the same specs from a compiled MuJoCo model.
+
+Example (a pendulum with a capsule along its arm, y-up world)::
+
+    from softmac_jax import articulated as art, articulated_build as ab
+
+    arm = ab.BodySpec(
+        name="arm", pos=(0, 1, 0), mass=1.0, inertia=(1e-2, 1e-3, 1e-2),
+        ipos=(0, -0.25, 0), joints=[ab.JointSpec("hinge", axis=(0, 0, 1))],
+        geoms=[ab.GeomSpec("capsule", size=(0.02, 0.25), pos=(0, -0.25, 0),
+                           quat=(0.7071068, 0.7071068, 0, 0))],
+    )
+    model = ab.build_model([arm])
+    state = art.step(model, art.init_state(model, q=[0.3]))
 """
 
 from __future__ import annotations
@@ -13,17 +25,21 @@ from __future__ import annotations
 import dataclasses
 from typing import Sequence
 
+from typing import Any
+
 import jax.numpy as jnp
 import numpy as np
 
+from softmac_jax import sdf
 from softmac_jax.articulated import (
-    _JOINT_NAMES,
-    _NQ,
-    _NV,
     BALL,
     FREE,
+    GEOM_TYPES,
     HINGE,
     INTEGRATORS,
+    JOINT_NQ,
+    JOINT_NV,
+    JOINT_TYPES,
     SLIDE,
     ArticulatedModel,
     ArticulatedParams,
@@ -68,6 +84,51 @@ class JointSpec:
 
 
 @dataclasses.dataclass
+class GeomSpec:
+    """One collision geom of a link (host-side description).
+
+    The geom frame is placed at ``pos``/``quat`` in the link frame.  Sizes
+    follow MuJoCo's ``size`` convention for its types:
+
+    ==========  =====================================  =================
+    type        size                                   sdf shape
+    ==========  =====================================  =================
+    plane       (ignored; infinite)                    half-space z ≤ 0
+    sphere      (radius,)                              sphere
+    capsule     (radius, half-length), axis z          capsule
+    cylinder    (radius, half-height), axis z          cylinder
+    ellipsoid   (radius x, radius y, radius z)         ellipsoid
+    box         (half x, half y, half z)               box
+    mesh        (ignored; ``mesh`` gives the surface)  mesh SDF grid
+    sdf         (ignored; ``shape`` is used as given)  ``shape``
+    ==========  =====================================  =================
+
+    For plane, capsule and cylinder the sdf shape (axis/normal +y) is rotated
+    onto the geom's +z (:data:`~softmac_jax.articulated.SHAPE_FRAME_QUAT`);
+    an "sdf" geom's shape uses the geom frame as its body frame.
+
+    Attributes:
+      type:      one of :data:`~softmac_jax.articulated.GEOM_TYPES`.
+      size:      MuJoCo-style sizes [m] (see the table).
+      pos:       (3,) geom origin in the link frame [m].
+      quat:      (4,) geom orientation in the link frame (w, x, y, z).
+      friction:  Coulomb friction coefficient μ ≥ 0.
+      mesh:      ("mesh") (vertices (n, 3) [m] in the geom frame, faces (m, 3)).
+      shape:     ("sdf") any :mod:`softmac_jax.sdf` 3D shape.
+      name:      optional name.
+    """
+
+    type: str = "sphere"
+    size: Sequence[float] = (0.05,)
+    pos: Sequence[float] = (0.0, 0.0, 0.0)
+    quat: Sequence[float] = (1.0, 0.0, 0.0, 0.0)
+    friction: float = 1.0
+    mesh: Any = None
+    shape: Any = None
+    name: str = ""
+
+
+@dataclasses.dataclass
 class BodySpec:
     """One link (host-side description).
 
@@ -81,6 +142,7 @@ class BodySpec:
                 mass, in the link frame [kg·m²].
       ipos:     (3,) centre of mass in the link frame [m].
       joints:   joints connecting the link to its parent (none: welded).
+      geoms:    collision geoms fixed to the link.
     """
 
     name: str = ""
@@ -91,6 +153,7 @@ class BodySpec:
     inertia: Sequence = (1.0, 1.0, 1.0)
     ipos: Sequence[float] = (0.0, 0.0, 0.0)
     joints: Sequence[JointSpec] = ()
+    geoms: Sequence[GeomSpec] = ()
 
 
 @dataclasses.dataclass
@@ -155,14 +218,60 @@ def _inertia_matrix(inertia, name):
     return 0.5 * (a + a.T)
 
 
+def _check_size(size, n, what):
+    a = np.asarray(size, np.float64).reshape(-1)
+    if a.size < n or not np.all(a[:n] > 0):
+        raise ValueError(f"{what}: size needs {n} positive entries, got {list(a)}")
+    return a[:n]
+
+
+def geom_shape(spec: GeomSpec, dtype=None, mesh_sdf_kw: dict | None = None, what: str = "geom"):
+    """The :mod:`softmac_jax.sdf` shape of one geom (sizes cast to ``dtype``).
+
+    Raises:
+      ValueError: unsupported type (named), bad sizes, missing mesh/shape.
+    """
+    dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
+    t = spec.type
+
+    def arr(x):
+        return jnp.asarray(x, dtype)
+
+    if t == "plane":
+        return sdf.half_space(3)
+    if t == "sphere":
+        return sdf.sphere(arr(_check_size(spec.size, 1, what)[0]))
+    if t == "capsule":
+        r, h = _check_size(spec.size, 2, what)
+        return sdf.capsule(arr(r), arr(h))
+    if t == "cylinder":
+        r, h = _check_size(spec.size, 2, what)
+        return sdf.cylinder(arr(r), arr(h))
+    if t == "ellipsoid":
+        return sdf.ellipsoid(arr(_check_size(spec.size, 3, what)))
+    if t == "box":
+        return sdf.box(arr(_check_size(spec.size, 3, what)))
+    if t == "mesh":
+        if spec.mesh is None:
+            raise ValueError(f"{what}: a mesh geom needs mesh=(vertices, faces)")
+        return sdf.mesh_sdf(spec.mesh, dtype=dtype, **(mesh_sdf_kw or {}))
+    if t == "sdf":
+        if spec.shape is None or not hasattr(spec.shape, "local_sdf") or spec.shape.dim != 3:
+            raise ValueError(f"{what}: an 'sdf' geom needs shape= a 3D softmac_jax.sdf shape")
+        return spec.shape
+    raise ValueError(f"{what}: unsupported geom type {t!r} (supported: {list(GEOM_TYPES)})")
+
+
 def build_model(
     bodies: Sequence[BodySpec],
     actuators: Sequence[ActuatorSpec] = (),
     *,
-    gravity: Sequence[float] = (0.0, 0.0, -9.81),
+    world_geoms: Sequence[GeomSpec] = (),
+    gravity: Sequence[float] = (0.0, -9.81, 0.0),
     dt: float = 2e-3,
     integrator: str = "euler",
-    dtype=jnp.float32,
+    dtype=None,
+    mesh_sdf_kw: dict | None = None,
     limit_timeconst: float = 0.02,
     limit_dampratio: float = 1.0,
     limit_width: float | Sequence[float] = 1e-3,
@@ -171,6 +280,20 @@ def build_model(
 ) -> ArticulatedModel:
     """Build a model from host-side specs (no model file, no mujoco needed).
 
+    Args:
+      bodies: the links, parents before children.
+      actuators: the actuators (order = the order of ``action``).
+      world_geoms: collision geoms fixed in the world (pose in the world frame).
+      gravity: (3,) [m/s²]; y-up by default.
+      dt: time step [s].
+      integrator: "euler", "implicit_pd" or "explicit".
+      dtype: dtype of every parameter and geom size; None: JAX's default
+        float (float64 under ``jax_enable_x64``).
+      mesh_sdf_kw: keyword arguments of :func:`softmac_jax.sdf.mesh_sdf` for
+        mesh geoms (grid spacing ``dx``, ``margin``, ``cache_dir``, ...).
+
+    Geoms are numbered world geoms first, then each link's in link order.
+
     Joint-limit penalties (scalars or per joint; see :func:`limit_force`):
     time constant ``limit_timeconst`` and damping ratio ``limit_dampratio``
     relative to the joint's current diagonal inertia (MuJoCo's default
@@ -178,10 +301,11 @@ def build_model(
     ``limit_damping``, smoothed over ``limit_width``.
 
     Raises:
-      ValueError: bad topology, unsupported joint type, non-positive mass or
-        inertia of a moving link, actuator on a missing or multi-DoF joint,
-        unknown integrator.
+      ValueError: bad topology, unsupported joint or geom type, non-positive
+        mass or inertia of a moving link, actuator on a missing or multi-DoF
+        joint, bad geom sizes or friction, unknown integrator.
     """
+    dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator: expected one of {INTEGRATORS}, got {integrator!r}")
     nb = len(bodies)
@@ -206,9 +330,9 @@ def build_model(
         inertia.append(_inertia_matrix(body.inertia, names[-1]))
         moving[b] = bool(body.joints) or (body.parent >= 0 and moving[body.parent])
         for js in body.joints:
-            if js.type not in _JOINT_NAMES:
-                raise ValueError(f"joint {js.name!r}: unsupported joint type {js.type!r} (have {list(_JOINT_NAMES)})")
-            t = _JOINT_NAMES[js.type]
+            if js.type not in JOINT_TYPES:
+                raise ValueError(f"joint {js.name!r}: unsupported joint type {js.type!r} (have {list(JOINT_TYPES)})")
+            t = JOINT_TYPES[js.type]
             if t == FREE and (body.parent != -1 or len(body.joints) != 1):
                 raise ValueError(f"joint {js.name!r}: a free joint must be the only joint of a child of the world")
             if t in (FREE, BALL) and (js.limited or js.stiffness):
@@ -240,14 +364,14 @@ def build_model(
             else:
                 q0 = np.array([0.0 if js.qpos0 is None else float(js.qpos0)])
                 qs = np.array([float(js.springref)])
-            if q0.shape != (_NQ[t],):
-                raise ValueError(f"joint {jnames[-1]!r}: qpos0 must have {_NQ[t]} entries")
+            if q0.shape != (JOINT_NQ[t],):
+                raise ValueError(f"joint {jnames[-1]!r}: qpos0 must have {JOINT_NQ[t]} entries")
             qpos0.append(q0)
             qspring.append(qs)
-            damp += [float(js.damping)] * _NV[t]
-            arm += [float(js.armature)] * _NV[t]
-            nq += _NQ[t]
-            nv += _NV[t]
+            damp += [float(js.damping)] * JOINT_NV[t]
+            arm += [float(js.armature)] * JOINT_NV[t]
+            nq += JOINT_NQ[t]
+            nv += JOINT_NV[t]
     for b in range(nb):
         if not moving[b]:
             if mass[b] < 0:
@@ -286,6 +410,26 @@ def build_model(
         if act.forcelimited and not a_fr[-1][0] <= a_fr[-1][1]:
             raise ValueError(f"actuator {act.name or k!r}: forcerange lower > upper")
     nj, nu = len(jt), len(a_dof)
+    g_body, g_type, g_name, g_shape, g_pos, g_quat, g_fric = [], [], [], [], [], [], []
+    owned = [(-1, g) for g in world_geoms] + [(b, g) for b, body in enumerate(bodies) for g in body.geoms]
+    for b, g in owned:
+        k = len(g_body)
+        what = f"geom {g.name or k!r}" + (f" of body {names[b]!r}" if b >= 0 else " (world)")
+        if g.type not in GEOM_TYPES:
+            raise ValueError(f"{what}: unsupported geom type {g.type!r} (supported: {list(GEOM_TYPES)})")
+        if not float(g.friction) >= 0:
+            raise ValueError(f"{what}: friction must be >= 0, got {g.friction}")
+        gq = np.asarray(g.quat, float)
+        if gq.shape != (4,) or not np.linalg.norm(gq) > 0:
+            raise ValueError(f"{what}: quat must be a non-zero (4,) quaternion, got {g.quat}")
+        g_body.append(b)
+        g_type.append(g.type)
+        g_name.append(g.name or f"geom{k}")
+        g_shape.append(geom_shape(g, dtype, mesh_sdf_kw, what))
+        g_pos.append(np.asarray(g.pos, float))
+        g_quat.append(gq / np.linalg.norm(gq))
+        g_fric.append(float(g.friction))
+    ng = len(g_body)
 
     def arr(x, shape):
         return jnp.asarray(np.asarray(x, np.float64).reshape(shape), dtype)
@@ -314,6 +458,9 @@ def build_model(
         actuator_bias=arr(a_bias, (nu, 3)),
         actuator_ctrlrange=arr(a_cr, (nu, 2)),
         actuator_forcerange=arr(a_fr, (nu, 2)),
+        geom_pos=arr(g_pos, (ng, 3)),
+        geom_quat=arr(g_quat, (ng, 4)),
+        geom_friction=arr(g_fric, (ng,)),
         gravity=arr(gravity, (3,)),
         dt=arr(dt, ()),
     )
@@ -340,5 +487,10 @@ def build_model(
         actuator_forcelimited=tuple(a_fl),
         integrator=integrator,
         params=params,
+        n_geom=ng,
+        geom_body=tuple(g_body),
+        geom_type=tuple(g_type),
+        geom_names=tuple(g_name),
+        geom_shape=tuple(g_shape),
     )
     return model

@@ -1,23 +1,48 @@
 """Load articulated models from MJCF or URDF through MuJoCo's compiler.
 
 The ``mujoco`` package (C bindings, not MJX) is imported lazily, only here:
-it compiles the file into the kinematic tree, inertias, joints and actuators
-(``mujoco.MjModel``), which :func:`from_mjmodel` turns into host-side specs for
-:func:`softmac_jax.articulated.build_model`.  Geoms only matter through the
-inertias MuJoCo derives from them; contacts and equality constraints are not
-part of this engine.
+it compiles the file into the kinematic tree, inertias, joints, actuators and
+geoms (``mujoco.MjModel``), which :func:`from_mjmodel` turns into host-side
+specs for :func:`softmac_jax.articulated_build.build_model`.
+
+Geoms become the model's collision geoms (MPM colliders): by default every
+geom, MuJoCo types plane, sphere, capsule, cylinder, ellipsoid, box and mesh
+(a mesh through :func:`softmac_jax.sdf.mesh_sdf` of its compiled vertices and
+faces); the ``geoms`` argument of :func:`from_mjmodel` selects a subset.  The
+geom frame is MuJoCo's (``geom_pos``/``geom_quat``), so
+:func:`softmac_jax.articulated.geom_poses` equals MuJoCo's
+``geom_xpos``/``geom_xmat``.  MuJoCo's own rigid–rigid contacts and equality
+constraints are not part of this engine.
+
+The project's models ship inside the package (``softmac_jax/models``):
+:func:`load_model` by name, :func:`model_path` for the file.
 """
 
 from __future__ import annotations
 
+import importlib.resources
 from pathlib import Path
+from typing import Callable, Collection, Union
 
-import jax.numpy as jnp
 import numpy as np
 
 from softmac_jax import articulated as art
+from softmac_jax import articulated_build as ab
 
 _TYPE_NAMES = {0: "free", 1: "ball", 2: "slide", 3: "hinge"}
+#: The models shipped with the package (``softmac_jax/models/<name>.xml``).
+MODEL_NAMES = ("glass", "gripper", "door", "panda")
+#: MuJoCo geom types this engine turns into sdf shapes (``mjtGeom`` names).
+_GEOM_NAMES = {
+    "mjGEOM_PLANE": "plane",
+    "mjGEOM_SPHERE": "sphere",
+    "mjGEOM_CAPSULE": "capsule",
+    "mjGEOM_ELLIPSOID": "ellipsoid",
+    "mjGEOM_CYLINDER": "cylinder",
+    "mjGEOM_BOX": "box",
+    "mjGEOM_MESH": "mesh",
+}
+GeomFilter = Union[str, Collection[str], Callable[..., bool]]
 
 
 def _mujoco():
@@ -70,46 +95,113 @@ def _check_supported(m):
             raise ValueError(f"actuator_gear: actuator {name!r} may only use gear[0]")
 
 
+def _geom_selector(m, geoms: GeomFilter):
+    """Predicate ``keep(geom_id)`` from the ``geoms`` argument of :func:`from_mjmodel`."""
+    mujoco = _mujoco()
+    if callable(geoms):
+        return lambda g: bool(geoms(m, g))
+    if geoms == "all":
+        return lambda g: True
+    if geoms == "none":
+        return lambda g: False
+    if isinstance(geoms, str):
+        raise ValueError(f"geoms: expected 'all', 'none', a collection of geom names or a predicate, got {geoms!r}")
+    wanted = set(geoms)
+    have = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in range(m.ngeom)}
+    missing = sorted(wanted - have)
+    if missing:
+        raise ValueError(f"geoms: no geom named {missing} in the model")
+    return lambda g: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) in wanted
+
+
+def _geom_spec(m, g, name) -> ab.GeomSpec:
+    """Host-side spec of MuJoCo geom ``g``; ValueError for an unsupported type."""
+    mujoco = _mujoco()
+    mj_type = mujoco.mjtGeom(int(m.geom_type[g])).name
+    if mj_type not in _GEOM_NAMES:
+        raise ValueError(
+            f"geom_type: geom {name!r} has type {mj_type} (unsupported; supported: "
+            f"{sorted(_GEOM_NAMES)}; pass geoms= to leave it out)"
+        )
+    mesh = None
+    if _GEOM_NAMES[mj_type] == "mesh":
+        k = int(m.geom_dataid[g])
+        v0, nv = int(m.mesh_vertadr[k]), int(m.mesh_vertnum[k])
+        f0, nf = int(m.mesh_faceadr[k]), int(m.mesh_facenum[k])
+        mesh = (np.array(m.mesh_vert[v0 : v0 + nv], np.float64), np.array(m.mesh_face[f0 : f0 + nf], np.int64))
+    return ab.GeomSpec(
+        type=_GEOM_NAMES[mj_type],
+        size=m.geom_size[g].copy(),
+        pos=m.geom_pos[g].copy(),
+        quat=m.geom_quat[g].copy(),
+        friction=float(m.geom_friction[g, 0]),
+        mesh=mesh,
+        name=name,
+    )
+
+
 def from_mjmodel(
     m,
     *,
-    dtype=jnp.float32,
+    dtype=None,
     integrator: str = "euler",
     limits: bool = True,
+    geoms: GeomFilter = "all",
+    mesh_sdf_kw: dict | None = None,
     **build_kw,
 ) -> art.ArticulatedModel:
     """Convert a compiled ``mujoco.MjModel`` into an :class:`ArticulatedModel`.
 
     Args:
       m: the MuJoCo model.
-      dtype: parameter dtype (float32 by default).
+      dtype: parameter dtype; None: JAX's default float (float64 under
+        ``jax_enable_x64``).
       integrator: "euler" (as MuJoCo's), "implicit_pd" or "explicit".
       limits: keep the joints' limits (as smooth penalties; MuJoCo's own limits
         are constraints, which this engine does not have).
-      **build_kw: forwarded to :func:`build_model` (limit parameters).
+      geoms: which MuJoCo geoms become collision geoms: "all" (default),
+        "none", a collection of geom names, or a predicate
+        ``geoms(m, geom_id) -> bool`` (e.g. ``lambda m, g: m.geom_group[g] == 3``
+        for models whose visual geoms are in another group, or
+        ``lambda m, g: m.geom_contype[g] or m.geom_conaffinity[g]`` for
+        MuJoCo's own colliders).  Kept geoms keep MuJoCo's order, name
+        (``geom<id>`` if unnamed), pose, size and sliding friction
+        ``geom_friction[:, 0]``.
+      mesh_sdf_kw: keyword arguments of :func:`softmac_jax.sdf.mesh_sdf` for
+        mesh geoms (``dx``, ``margin``, ``cache_dir``, ...).
+      **build_kw: forwarded to :func:`softmac_jax.articulated_build.build_model`
+        (limit parameters).
 
     Raises:
       ValueError: unsupported model features (equality constraints, tendons,
-        non-joint or dynamic actuators, ...), bad masses or inertias.
+        non-joint or dynamic actuators, a kept geom of an unsupported type such
+        as an hfield, ...), bad masses or inertias, unknown geom names.
     """
     mujoco = _mujoco()
     _check_supported(m)
+    keep = _geom_selector(m, geoms)
 
     def name(obj, i, default):
         return mujoco.mj_id2name(m, obj, i) or default
 
+    def body_geoms(b):
+        start, count = int(m.body_geomadr[b]), int(m.body_geomnum[b])
+        ids = range(start, start + count) if start >= 0 else ()
+        return [_geom_spec(m, g, name(mujoco.mjtObj.mjOBJ_GEOM, g, f"geom{g}")) for g in ids if keep(g)]
+
     bodies = []
     for b in range(1, m.nbody):
-        rot = art._np_quat_to_mat(m.body_iquat[b])
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, m.body_iquat[b])
+        rot = rot.reshape(3, 3)
         inertia = rot @ np.diag(m.body_inertia[b]) @ rot.T
         joints = []
         for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
             t = int(m.jnt_type[j])
             qa, da = m.jnt_qposadr[j], m.jnt_dofadr[j]
-            nq = {0: 7, 1: 4, 2: 1, 3: 1}[t]
-            q0 = m.qpos0[qa : qa + nq]
+            q0 = m.qpos0[qa : qa + art.JOINT_NQ[t]]
             joints.append(
-                art.JointSpec(
+                ab.JointSpec(
                     type=_TYPE_NAMES[t],
                     axis=m.jnt_axis[j].copy(),
                     pos=m.jnt_pos[j].copy(),
@@ -124,7 +216,7 @@ def from_mjmodel(
                 )
             )
         bodies.append(
-            art.BodySpec(
+            ab.BodySpec(
                 name=name(mujoco.mjtObj.mjOBJ_BODY, b, f"body{b}"),
                 parent=int(m.body_parentid[b]) - 1,
                 pos=m.body_pos[b].copy(),
@@ -133,6 +225,7 @@ def from_mjmodel(
                 inertia=inertia,
                 ipos=m.body_ipos[b].copy(),
                 joints=joints,
+                geoms=body_geoms(b),
             )
         )
     actuators = []
@@ -142,7 +235,7 @@ def from_mjmodel(
         gain = m.actuator_gainprm[k, :3].copy() if aff_gain else np.array([m.actuator_gainprm[k, 0], 0.0, 0.0])
         bias = m.actuator_biasprm[k, :3].copy() if aff_bias else np.zeros(3)
         actuators.append(
-            art.ActuatorSpec(
+            ab.ActuatorSpec(
                 joint=int(m.actuator_trnid[k, 0]),
                 gear=float(m.actuator_gear[k, 0]),
                 gain=gain,
@@ -154,13 +247,15 @@ def from_mjmodel(
                 name=name(mujoco.mjtObj.mjOBJ_ACTUATOR, k, f"actuator{k}"),
             )
         )
-    return art.build_model(
+    return ab.build_model(
         bodies,
         actuators,
+        world_geoms=body_geoms(0),
         gravity=m.opt.gravity.copy(),
         dt=float(m.opt.timestep),
         integrator=integrator,
         dtype=dtype,
+        mesh_sdf_kw=mesh_sdf_kw,
         **build_kw,
     )
 
@@ -170,9 +265,24 @@ def load_mjcf(source: str | Path, **kw) -> art.ArticulatedModel:
     return from_mjmodel(compile_mjmodel(source), **kw)
 
 
+def model_path(name: str) -> Path:
+    """Path of one of the package's models: "glass", "gripper", "door", "panda".
+
+    The files ship as package data (``softmac_jax/models``), so this works from
+    an installed wheel as well as from a source checkout.
+    """
+    if name not in MODEL_NAMES:
+        raise ValueError(f"name: no model {name!r} (have {MODEL_NAMES})")
+    path = Path(str(importlib.resources.files("softmac_jax") / "models" / f"{name}.xml"))
+    if not path.is_file():
+        raise ValueError(f"name: model file {path} is missing from the installed package")
+    return path
+
+
 def load_model(name: str, **kw) -> art.ArticulatedModel:
-    """One of the project's models in ``models/``: "glass", "gripper", "door", "panda"."""
-    path = Path(__file__).resolve().parent.parent / "models" / f"{name}.xml"
-    if not path.exists():
-        raise ValueError(f"name: no model file {path}")
-    return load_mjcf(path, **kw)
+    """One of the package's models by name (see :func:`model_path`), converted
+    by :func:`from_mjmodel` with keyword arguments ``kw``.
+
+    All four are y-up (gravity along −y); see ``softmac_jax/models/README.md``.
+    """
+    return load_mjcf(model_path(name), **kw)

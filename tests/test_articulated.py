@@ -13,6 +13,7 @@ topology and dtype compiles once for the whole module.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -24,9 +25,10 @@ import jax.numpy as jnp
 mujoco = pytest.importorskip("mujoco")
 
 from softmac_jax import articulated as art  # noqa: E402
+from softmac_jax import articulated_build as ab  # noqa: E402
 from softmac_jax import mjcf  # noqa: E402
 
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+MODELS_DIR = Path(mjcf.model_path("panda")).parent  # the package's models (package data)
 
 # Tolerances (relative, ‖ours − MuJoCo‖ / ‖MuJoCo‖ per sample).
 QACC_TOL = {"float64": 1e-10, "float32": 1e-4}  # issue 4; float64 is rounding-limited (~1e-14 seen)
@@ -262,7 +264,12 @@ def test_link_velocities_and_quat(probed):
 # 4: 1000-step trajectory vs mj_step
 # ----------------------------------------------------------------------------
 
-_rollout = jax.jit(art.rollout, **FAST)
+def _states(s):
+    """Rollout observation: the whole state (stacked trajectory)."""
+    return s
+
+
+_rollout = jax.jit(functools.partial(art.rollout, observe=_states), **FAST)
 
 
 @pytest.mark.parametrize("name", TASK_MODELS)
@@ -297,7 +304,7 @@ GRAD_STEPS = 20
 
 def _traj_loss(params, model, ctrl, wrench, q0, qd0, weights):
     model = art.apply_params(model, params)
-    _, traj = art.rollout(model, art.ArticulatedState(q=q0, qd=qd0), ctrl, wrench)
+    _, traj = art.rollout(model, art.ArticulatedState(q=q0, qd=qd0), ctrl, wrench, observe=_states)
     return jnp.sum(weights[0] * traj.q) + jnp.sum(weights[1] * traj.qd)
 
 
@@ -375,12 +382,13 @@ def test_mass_gradient_identifies_parameters():
 def _stiff_gripper(integrator):
     finger = dict(mass=0.03, inertia=(1e-5, 1e-5, 1e-5))
     bodies = [
-        art.BodySpec(name="palm", mass=0.1, inertia=(1e-3, 1e-3, 1e-3)),
-        art.BodySpec(name="left", parent=0, pos=(0, 0.05, 0), joints=[art.JointSpec("slide", axis=(0, 1, 0), name="l")], **finger),
-        art.BodySpec(name="right", parent=0, pos=(0, -0.05, 0), joints=[art.JointSpec("slide", axis=(0, -1, 0), name="r")], **finger),
+        ab.BodySpec(name="palm", mass=0.1, inertia=(1e-3, 1e-3, 1e-3)),
+        ab.BodySpec(name="left", parent=0, pos=(0, 0.05, 0), joints=[ab.JointSpec("slide", axis=(0, 1, 0), name="l")], **finger),
+        ab.BodySpec(name="right", parent=0, pos=(0, -0.05, 0), joints=[ab.JointSpec("slide", axis=(0, -1, 0), name="r")], **finger),
     ]
-    acts = [art.position_servo("l", kp=2000.0, kv=50.0), art.position_servo("r", kp=2000.0, kv=50.0)]
-    return art.build_model(bodies, acts, dt=2e-3, integrator=integrator, dtype=jnp.float32)
+    acts = [ab.position_servo("l", kp=2000.0, kv=50.0), ab.position_servo("r", kp=2000.0, kv=50.0)]
+    # gravity along -z, across the y-sliding fingers, as before the builder's default became y-up
+    return ab.build_model(bodies, acts, gravity=(0, 0, -9.81), dt=2e-3, integrator=integrator, dtype=jnp.float32)
 
 
 def test_stiff_pd_implicit_is_stable_explicit_diverges():
@@ -453,7 +461,7 @@ ENERGY_STEPS = 500
 
 def _energy_traj_one(model, state):
     e0 = sum(art.energy(model, state))
-    final, traj = art.rollout(model, state, jnp.zeros((ENERGY_STEPS, 0), model.dtype), None)
+    final, traj = art.rollout(model, state, jnp.zeros((ENERGY_STEPS, 0), model.dtype), None, observe=_states)
     kin, pot = jax.vmap(art.energy, in_axes=(None, 0))(model, traj)
     return final, e0, kin + pot
 
@@ -473,10 +481,10 @@ def _max_energy_error(model, state, dt, chunks):
 
 def test_energy_pendulum_first_order():
     bodies = [
-        art.BodySpec(name="bob", pos=(0, 0, 1), mass=1.0, inertia=(1e-3, 1e-3, 1e-3), ipos=(0.5, 0, 0),
-                     joints=[art.JointSpec("hinge", axis=(0, 1, 0))])
+        ab.BodySpec(name="bob", pos=(0, 0, 1), mass=1.0, inertia=(1e-3, 1e-3, 1e-3), ipos=(0.5, 0, 0),
+                    joints=[ab.JointSpec("hinge", axis=(0, 1, 0))])
     ]
-    model = art.build_model(bodies, gravity=(0, 0, -9.81), dtype=jnp.float64)
+    model = ab.build_model(bodies, gravity=(0, 0, -9.81), dtype=jnp.float64)
     state = art.init_state(model, q=[0.3], qd=[2.0])
     err1 = _max_energy_error(model, state, 2e-3, 1)  # 1 s
     err2 = _max_energy_error(model, state, 1e-3, 2)  # 1 s at half the step
@@ -485,8 +493,8 @@ def test_energy_pendulum_first_order():
 
 
 def test_energy_free_body_tumbling_first_order():
-    bodies = [art.BodySpec(name="box", mass=2.0, inertia=(0.1, 0.2, 0.3), joints=[art.JointSpec("free")])]
-    model = art.build_model(bodies, gravity=(0, 0, 0), dtype=jnp.float64)
+    bodies = [ab.BodySpec(name="box", mass=2.0, inertia=(0.1, 0.2, 0.3), joints=[ab.JointSpec("free")])]
+    model = ab.build_model(bodies, gravity=(0, 0, 0), dtype=jnp.float64)
     qd = np.array([0.3, -0.2, 0.1, 0.2, 3.0, 0.2])  # near the unstable intermediate axis: tumbles
     state = art.init_state(model, qd=qd)
     err1 = _max_energy_error(model, state, 2e-3, 1)
@@ -501,10 +509,10 @@ def test_energy_free_body_tumbling_first_order():
 
 
 def test_programmatic_glass_matches_mjcf():
-    ref = mjcf.load_model("glass", dtype=jnp.float64)
-    body = art.BodySpec(name="glass", pos=(0.70, 0.3149, 0.50), mass=2.2687, inertia=(0.0343, 0.0100, 0.0343),
-                        joints=[art.JointSpec("free", name="glass_free")])
-    built = art.build_model([body], gravity=(0, -9.8, 0), dt=1e-3, dtype=jnp.float64)
+    ref = mjcf.load_model("glass", dtype=jnp.float64, geoms="none")  # links only (geoms: test_geoms.py)
+    body = ab.BodySpec(name="glass", pos=(0.70, 0.3149, 0.50), mass=2.2687, inertia=(0.0343, 0.0100, 0.0343),
+                       joints=[ab.JointSpec("free", name="glass_free")])
+    built = ab.build_model([body], gravity=(0, -9.8, 0), dt=1e-3, dtype=jnp.float64)
     assert built.jnt_type == ref.jnt_type and built.body_parent == ref.body_parent
     for a, b in zip(jax.tree.leaves(built.params), jax.tree.leaves(ref.params)):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
@@ -536,22 +544,22 @@ def test_wrench_convention_and_point_velocity():
 
 
 def test_bad_inputs():
-    ok = art.BodySpec(name="a", joints=[art.JointSpec("hinge", name="h")])
+    ok = ab.BodySpec(name="a", joints=[ab.JointSpec("hinge", name="h")])
     with pytest.raises(ValueError, match="joint type"):
-        art.build_model([art.BodySpec(joints=[art.JointSpec("screw")])])
+        ab.build_model([ab.BodySpec(joints=[ab.JointSpec("screw")])])
     with pytest.raises(ValueError, match="mass"):
-        art.build_model([art.BodySpec(mass=0.0, joints=[art.JointSpec("hinge")])])
+        ab.build_model([ab.BodySpec(mass=0.0, joints=[ab.JointSpec("hinge")])])
     with pytest.raises(ValueError, match="inertia"):
-        art.build_model([art.BodySpec(inertia=(1.0, -1.0, 1.0), joints=[art.JointSpec("hinge")])])
+        ab.build_model([ab.BodySpec(inertia=(1.0, -1.0, 1.0), joints=[ab.JointSpec("hinge")])])
     with pytest.raises(ValueError, match="no joint named"):
-        art.build_model([ok], [art.motor("missing")])
+        ab.build_model([ok], [ab.motor("missing")])
     with pytest.raises(ValueError, match="integrator"):
-        art.build_model([ok], integrator="rk4")
-    model = art.build_model([ok], [art.motor("h")], dtype=jnp.float64)
+        ab.build_model([ok], integrator="rk4")
+    model = ab.build_model([ok], [ab.motor("h")], dtype=jnp.float64)
     state = art.init_state(model)
-    with pytest.raises(ValueError, match="ctrl"):
+    with pytest.raises(ValueError, match="action"):  # the argument was called ctrl
         art.step(model, state, np.zeros(2))
-    with pytest.raises(ValueError, match="wrench"):
+    with pytest.raises(ValueError, match="f_ext"):  # the argument was called wrench
         art.step(model, state, np.zeros(1), np.zeros((1, 3)))
     with pytest.raises(ValueError, match="state.q"):
         art.step(model, art.ArticulatedState(q=np.zeros(2), qd=np.zeros(1)), np.zeros(1))

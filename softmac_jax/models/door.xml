@@ -1,8 +1,9 @@
-<!-- softmac_jax: the door task's hinged door (SoftMAC demo_door; facts §5.4).
+<!-- softmac_jax: the door task's hinged door (SoftMAC demo_door).
      y-up world, dt = env_dt = 1e-3.  Revolute joint about y at (0.25, 0, 0.3), limits +-3.14 rad,
      mass 0.01125 kg, inertia diag (2.83e-6, 7.83e-6, 1.06e-5) with the COM at the hinge (so gravity
-     exerts no torque).  Geoms (visual only): slab [0,0.5]x[0,0.3]x[0,0.025], two standoffs and the
-     handle bar, in the door's local frame. -->
+     exerts no torque).  Collision geoms (MPM colliders; contype/conaffinity 0 keeps MuJoCo itself
+     from colliding them): slab [0,0.5]x[0,0.3]x[0,0.025], two standoffs and the handle bar, in the
+     door's local frame. -->
 <mujoco model="door">
   <option timestep="0.001" gravity="0 -9.8 0" integrator="Euler"/>
   <worldbody>

@@ -1,16 +1,21 @@
 <!-- softmac_jax: mesh-free Franka Emika Panda (7 arm hinges + 2 finger slides, 9 position servos).
      Kinematics, inertias, joint damping/armature/ranges and actuator gains are those published in
      MuJoCo Menagerie, franka_emika_panda (mjx_panda.xml), Apache-2.0, Copyright DeepMind Technologies
-     Limited / Franka Emika; see http://www.apache.org/licenses/LICENSE-2.0.  Changes here: meshes and
-     collision geoms removed (one visual sphere per link kept out of contact), fingers actuated
-     independently.  z-up world, MuJoCo's default gravity, dt = 2e-3. -->
+     Limited / Franka Emika; see http://www.apache.org/licenses/LICENSE-2.0.  Changes here: meshes
+     removed; of the collision geoms, the hand's capsule and the four box pads of each finger kept
+     (the arm links' collision meshes dropped); fingers actuated independently.
+     y-up world: gravity 0 -9.81 0 and the base link0 rotated by -90 deg about x (quat 1 -1 0 0),
+     so the robot's own z (joint1's axis, "up" in Menagerie) is the world's +y and its x stays the
+     world's x; every other number is Menagerie's, in the robot's own frames.  dt = 2e-3.
+     contype/conaffinity 0: MuJoCo itself does not collide the geoms (this engine has no rigid-rigid
+     contact); they are the MPM colliders. -->
 <mujoco model="panda">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.002" integrator="Euler"/>
+  <option timestep="0.002" gravity="0 -9.81 0" integrator="Euler"/>
   <default>
     <default class="panda">
       <joint armature="0.1" damping="1" axis="0 0 1" range="-2.8973 2.8973"/>
-      <geom contype="0" conaffinity="0" type="sphere" size="0.03"/>
+      <geom contype="0" conaffinity="0" type="box"/>
       <position forcerange="-100 100"/>
       <default class="finger">
         <joint axis="0 1 0" type="slide" range="0 0.04"/>
@@ -18,7 +23,7 @@
     </default>
   </default>
   <worldbody>
-    <body name="link0" childclass="panda">
+    <body name="link0" childclass="panda" quat="1 -1 0 0">
       <inertial mass="0.629769" pos="-0.041018 -0.00014 0.049974" fullinertia="0.00315 0.00388 0.004285 8.2904e-7 0.00015 8.2299e-6"/>
       <body name="link1" pos="0 0 0.333">
         <inertial mass="4.970684" pos="0.003875 0.002081 -0.04762" fullinertia="0.70337 0.70661 0.0091170 -0.00013900 0.0067720 0.019169"/>
@@ -43,15 +48,23 @@
                     <joint name="joint7" damping="2"/>
                     <body name="hand" pos="0 0 0.107" quat="0.9238795 0 0 -0.3826834">
                       <inertial mass="0.73" pos="-0.01 0 0.03" diaginertia="0.001 0.0025 0.0017"/>
-                      <geom name="hand_sphere" pos="0 0 0.03"/>
+                      <geom name="hand_capsule" type="capsule" size="0.04 0.06" pos="0 0 0.03" quat="1 1 0 0"/>
                       <site name="gripper" pos="0 0 0.1"/>
                       <body name="left_finger" pos="0 0 0.0584">
                         <inertial mass="0.015" pos="0 0 0" diaginertia="2.375e-6 2.375e-6 7.5e-7"/>
                         <joint name="finger_joint1" class="finger" damping="10"/>
+                        <geom name="left_pad1" size="0.011 0.0075 0.01" pos="0 0.0185 0.011"/>
+                        <geom name="left_pad2" size="0.011 0.0044 0.0019" pos="0 0.0068 0.0022"/>
+                        <geom name="left_pad3" size="0.00875 0.0035 0.01175" pos="0 0.0159 0.02835" quat="1 0.25 0 0"/>
+                        <geom name="left_pad4" size="0.00875 0.0076 0.00825" pos="0 0.00758 0.04525"/>
                       </body>
                       <body name="right_finger" pos="0 0 0.0584" quat="0 0 0 1">
                         <inertial mass="0.015" pos="0 0 0" diaginertia="2.375e-6 2.375e-6 7.5e-7"/>
                         <joint name="finger_joint2" class="finger" damping="10"/>
+                        <geom name="right_pad1" size="0.011 0.0075 0.01" pos="0 0.0185 0.011"/>
+                        <geom name="right_pad2" size="0.011 0.0044 0.0019" pos="0 0.0068 0.0022"/>
+                        <geom name="right_pad3" size="0.00875 0.0035 0.01175" pos="0 0.0159 0.02835" quat="1 0.25 0 0"/>
+                        <geom name="right_pad4" size="0.00875 0.0076 0.00825" pos="0 0.00758 0.04525"/>
                       </body>
                     </body>
                   </body>
