@@ -1,8 +1,26 @@
-"""Contact between MPM and rigid colliders: grid, particle-penalty and forecast.
+"""Contact between MPM particles and colliders: a coupling stage of the MPM substep.
 
-Three interchangeable models (SoftMAC paper §III, Fig. 3), chosen by the static
-``ContactConfig.kind``; each returns the reaction wrench on every collider so
-that rigid (and cloth) dynamics can take it.
+::
+
+    contact.step(model, state, colliders, cstates, config=None, action=None, f_ext=None)
+        -> (new mpm.State, reactions)
+    contact.step_with_info(...) -> (new mpm.State, reactions, aux)
+
+``contact.step`` is one MPM substep (``mpm.step``, same ``action`` (n_groups, d)
+[N] and ``f_ext`` (n_particles, d) [N]) with contact against the colliders held
+at their states ``cstates`` during the substep.  ``reactions`` is a tuple with
+one entry per collider, in the collider's own form: for a rigid collider
+(``sdf.Collider`` posed by ``sdf.ColliderState``) a (d + n_rot,) array
+[force N, torque N m] (n_rot = 3 in 3D, 1 in 2D), world frame, the torque about
+the collider's reference point ``ColliderState.position`` (whose velocity is
+``ColliderState.velocity``).  The reaction is the momentum the contact takes out
+of the particles in the substep divided by dt, so momentum is balanced to
+round-off.  ``aux`` holds diagnostics (``"eq4_before"``/``"eq4_after"`` with
+``ContactConfig.diagnostics``).  A scene with no colliders compiles no contact
+code (plain ``mpm.step``, reactions ``()``).
+
+Three interchangeable models (SoftMAC paper §III, Fig. 3), chosen by the
+static ``ContactConfig.kind``:
 
 * ``GRID``: a boundary condition on grid velocities at the node positions,
   after gravity and before the domain walls.  With the collider's signed
@@ -11,46 +29,57 @@ that rigid (and cloth) dynamics can take it.
   v_t = v_rel - min(v_n, 0) n, Coulomb friction for v_n < 0
   (v_t <- v_t max(0, 1 + mu v_n / |v_t|)), and the result is blended with
   s = min(exp(-beta d), 1): v = v_c + (1 - s) v_rel + s v_t, on nodes with
-  s > 0.1 or d <= 0 (the reference code's activation).
+  s > GRID_ACTIVE_S or d <= 0.  The reaction is summed over the nodes the
+  collider changed.
 * ``PARTICLE``: a penalty spring on particles in the band d < d_hat, added as
-  an impulse in P2G.  **Convention: the stiffness k is per unit mass**
-  [1/s^2]: the force on particle p is f = -k m_p (d - d_hat) n (the spring
-  starts d_hat outside the surface, as in the reference code), plus Coulomb
-  friction |f_t| <= mu |f|, capped so that it does not reverse v_t in one
-  substep.  (The reference code adds k |d - d_hat| dt per particle, not
-  scaled by mass; with its particle masses that is a far stiffer spring.)
+  an impulse in P2G.  **The stiffness k is per unit mass** [1/s^2]: the force
+  on particle p is f = -k m_p (d - d_hat) n (the spring starts d_hat outside
+  the surface), plus Coulomb friction |f_t| <= mu |f|, capped so that it does
+  not reverse v_t in one substep.  The reaction is minus the sum of the
+  penalty forces.
 * ``FORECAST`` (paper §III-B): P2G; grid operation v_hat = p/m + dt g and the
   domain walls; a forecast G2P v_init = W^T v_hat; the particle boundary
-  condition BC_p on particles with d <= d_hat (start-of-step positions):
-  for approaching particles drop v_n and apply friction (eq. 6), blend with
-  s (for d > 0), then "move to the nearest legal position": if
-  x* = x + v dt penetrates (d* < 0), v -= (d*/dt) n(x*); this gives v_tgt.
-  Then the grid velocities are corrected towards
-  argmin_v ||W^T v - v_tgt||^2 (eq. 4) by ``iterations`` steps of gradient
-  descent (eq. 5; one step by default) or of conjugate gradients, the walls
-  are re-applied, and the final G2P runs on the corrected grid.
-  The descent step (``normalize``, default) is mass-weighted and
-  preconditioned by the node masses, v_i <- v_i - alpha (sum_p w_ip m_p r_p)
-  / m_i with r = W^T v - v_tgt: the residual is transferred like a velocity,
-  which makes alpha independent of the particle density (for equal masses it
-  is eq. 5 with the step divided by sum_p w_ip).  The paper's and the
-  reference code's un-normalised eq. 5 is ``normalize=False`` (the paper's
-  alpha = 0.2, the code's 2.0).
+  condition BC_p on particles with d <= d_hat (start-of-step positions): for
+  approaching particles drop v_n and apply friction (eq. 6), blend with s (for
+  d > 0), then "move to the nearest legal position": if x* = x + v dt
+  penetrates (d* < 0), v -= (d*/dt) n(x*); this gives v_tgt.  Then the grid
+  velocities are corrected towards argmin_v ||W^T v - v_tgt||^2 (eq. 4) by
+  ``iterations`` steps of gradient descent (eq. 5; one step by default) or of
+  conjugate gradients, the walls are re-applied, and the final G2P runs on the
+  corrected grid.  The descent step (``normalize``, default) is mass-weighted
+  and preconditioned by the node masses, v_i <- v_i - alpha (sum_p w_ip m_p
+  r_p) / m_i with r = W^T v - v_tgt: the residual is transferred like a
+  velocity, which makes alpha independent of the particle density (for equal
+  masses it is eq. 5 with the step divided by sum_p w_ip).  The paper's
+  un-normalised eq. 5 is ``normalize=False`` (the paper's alpha = 0.2).  The
+  reaction is the grid momentum change of the correction (exactly the
+  particles' momentum change); with several colliders each particle's change
+  is shared by its per-collider target changes (a particle no collider
+  targeted goes to its nearest collider).
 
-Reaction wrench: the momentum the contact takes out of the particles in a
-substep, divided by dt, is the force on the collider (world frame); the
-torque is about the collider's ``position`` (its centre of mass).  For GRID
-it is summed over the nodes the collider changed, for PARTICLE over the
-penalised particles, for FORECAST it is the grid momentum change of the
-correction (exactly the particles' momentum change): one collider takes it
-all; with several, each particle's change is shared by its per-collider
-target changes (a particle that no collider targeted goes to its nearest
-collider).  Momentum is therefore balanced to round-off in every model.
-Wrenches are (n_colliders, d + n_rot) with n_rot = 3 in 3D, 1 in 2D:
-force [N] then torque [N m].
+Colliders.  Each model talks to a collider only through a small protocol
+(:func:`collider_interface`): a **query** at points x (n, d) (particles or grid
+nodes) returns a :class:`ContactQuery` (signed distance, outward normal, the
+velocity of the collider's surface point there, plus any data the collider
+needs later), and a **reaction** turns the per-point forces the particles exert
+on the collider at those query points into the collider's own reaction form
+(it must be linear in the forces: sharded scenes sum per-shard reactions).
+Rigid ``sdf.Collider`` s are built in.  Any other collider (e.g. a cloth mesh)
+plugs in without changes here by being a pytree with ``friction``, ``d_hat``
+and ``softness`` leaves and ``replace``, and two methods::
 
-A scene with no colliders compiles no contact code (``step`` falls back to
-``mpm.step``).
+    collider.contact_query(cstate, x) -> ContactQuery
+    collider.contact_reaction(cstate, query, force) -> reaction (any pytree)
+
+Sharding: with ``model.particle_shards`` = k > 1 the particle stages run on
+n/k particles per device through ``mpm.map_particle_shards`` (grid quantities
+and reactions summed over the shards); the result equals k = 1 up to the
+order of those sums.
+
+Parameters: ``get_params(colliders, config)`` / ``apply_params(colliders,
+config, params)`` read and write a :class:`Params` pytree (friction, d_hat,
+softness per collider; penalty stiffness and alpha).  Measurements behind the
+defaults are in ``docs/contact.md``.
 """
 
 from __future__ import annotations
@@ -58,7 +87,7 @@ from __future__ import annotations
 import enum
 import functools
 import math
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -81,6 +110,8 @@ GRID_ACTIVE_S = 0.1
 
 
 class ContactModel(enum.IntEnum):
+    """Which contact model ``ContactConfig.kind`` selects (see the module docstring)."""
+
     GRID = 0
     PARTICLE = 1
     FORECAST = 2
@@ -88,15 +119,15 @@ class ContactModel(enum.IntEnum):
 
 @pytree_dataclass
 class ContactConfig:
-    """Which contact model, and its parameters.
+    """Which contact model, and its parameters (build with :meth:`create`).
 
     Attributes:
       kind:          static ContactModel
       iterations:    static number of correction iterations (FORECAST)
       solver:        static "descent" (eq. 5, repeated) or "cg" (FORECAST)
-      normalize:     static, divide the descent step by sum_p w_ip per node
+      normalize:     static, mass-normalised descent step (FORECAST)
       reapply_walls: static, re-apply the domain walls after the correction
-      diagnostics:   static, also return the eq. 4 objective before/after
+      diagnostics:   static, also return the eq. 4 objective before/after in aux
       band_capacity: static, fraction of the particles the one-step forecast
                      gathers into its largest band buffer (smaller buffers
                      halve it, ``band_buffer_sizes``; 0: always all particles;
@@ -118,6 +149,13 @@ class ContactConfig:
     @staticmethod
     def create(kind="forecast", *, alpha=None, stiffness=1e4, iterations=1, solver="descent",
                normalize=True, reapply_walls=True, diagnostics=False, band_capacity=0.25):
+        """A validated config; ``kind`` is a ContactModel or its name.
+
+        alpha defaults to DEFAULT_ALPHA (normalised) or DEFAULT_ALPHA_PLAIN.
+
+        Raises:
+          ValueError naming the offending argument.
+        """
         if isinstance(kind, str):
             try:
                 kind = ContactModel[kind.upper()]
@@ -137,7 +175,159 @@ class ContactConfig:
             raise ValueError(f"band_capacity: must be in [0, 1], got {band_capacity}")
         return ContactConfig(kind=int(ContactModel(kind)), iterations=int(iterations), solver=solver,
                              normalize=bool(normalize), reapply_walls=bool(reapply_walls),
-                             diagnostics=bool(diagnostics), band_capacity=float(band_capacity), alpha=jnp.asarray(alpha), stiffness=jnp.asarray(stiffness))
+                             diagnostics=bool(diagnostics), band_capacity=float(band_capacity),
+                             alpha=jnp.asarray(alpha), stiffness=jnp.asarray(stiffness))
+
+
+# ---------------------------------------------------------------------------
+# parameters
+# ---------------------------------------------------------------------------
+
+
+@pytree_dataclass
+class Params:
+    """Differentiable contact parameters of a scene (arrays only).
+
+    Attributes:
+      friction:  (n_col,) Coulomb coefficient mu of each collider
+      d_hat:     (n_col,) contact threshold d_hat [m] of each collider
+      softness:  (n_col,) beta [1/m] of the blend s = min(exp(-beta d), 1)
+      stiffness: () penalty stiffness per unit mass k [1/s^2] (PARTICLE)
+      alpha:     () forecast descent step (FORECAST)
+    """
+
+    friction: jax.Array
+    d_hat: jax.Array
+    softness: jax.Array
+    stiffness: jax.Array
+    alpha: jax.Array
+
+
+_COLLIDER_PARAMS = ("friction", "d_hat", "softness")
+
+
+def get_params(colliders: Sequence[Any], config: Optional[ContactConfig] = None) -> Params:
+    """The contact parameters of ``colliders`` and ``config`` (default config if None)."""
+    config = config or ContactConfig.create()
+    colliders = tuple(colliders)
+
+    def stack(name):
+        if not colliders:
+            return jnp.zeros((0,), jnp.asarray(config.alpha).dtype)
+        return jnp.stack([jnp.asarray(getattr(c, name)) for c in colliders])
+
+    return Params(**{k: stack(k) for k in _COLLIDER_PARAMS},
+                  stiffness=jnp.asarray(config.stiffness), alpha=jnp.asarray(config.alpha))
+
+
+def apply_params(colliders: Sequence[Any], config: Optional[ContactConfig], params: Params):
+    """(colliders, config) with the values of ``params`` (from :func:`get_params`).
+
+    Each leaf is cast to the dtype of the value it replaces.
+
+    Raises:
+      TypeError if ``params`` is not a :class:`Params`; ValueError naming the
+      field whose shape does not match (per-collider fields (n_col,), the
+      others ()).
+    """
+    if not isinstance(params, Params):
+        raise TypeError(f"params: expected contact.Params (see contact.get_params), got {type(params).__name__}")
+    config = config or ContactConfig.create()
+    colliders = tuple(colliders)
+    n = len(colliders)
+    for name in _COLLIDER_PARAMS:
+        if jnp.shape(getattr(params, name)) != (n,):
+            raise ValueError(f"params.{name}: expected shape ({n},) (one per collider), got {jnp.shape(getattr(params, name))}")
+    for name in ("stiffness", "alpha"):
+        if jnp.shape(getattr(params, name)) != ():
+            raise ValueError(f"params.{name}: expected shape (), got {jnp.shape(getattr(params, name))}")
+
+    def cast(new, old):
+        return jnp.asarray(new).astype(jnp.asarray(old).dtype)
+
+    cols = tuple(c.replace(**{k: cast(getattr(params, k)[i], getattr(c, k)) for k in _COLLIDER_PARAMS})
+                 for i, c in enumerate(colliders))
+    config = config.replace(stiffness=cast(params.stiffness, config.stiffness), alpha=cast(params.alpha, config.alpha))
+    return cols, config
+
+
+# ---------------------------------------------------------------------------
+# the collider protocol
+# ---------------------------------------------------------------------------
+
+
+@pytree_dataclass
+class ContactQuery:
+    """What a collider reports at n query points (particles or grid nodes).
+
+    Attributes:
+      x:        (n, d) query points [m]
+      distance: (n,) signed distance [m], negative inside the collider
+      normal:   (n, d) unit outward normal at the closest surface point
+      velocity: (n, d) velocity of the collider's surface point there [m/s]
+      extra:    collider-specific data its reaction needs (None for rigid)
+    """
+
+    x: jax.Array
+    distance: jax.Array
+    normal: jax.Array
+    velocity: jax.Array
+    extra: Any = None
+
+
+class RigidInterface:
+    """The collider protocol of a rigid ``sdf.Collider`` posed by ``sdf.ColliderState``."""
+
+    @staticmethod
+    def query(collider, cstate, x: jax.Array) -> ContactQuery:
+        """Signed distance, normal and body-point velocity v + w x (x - p) at x (n, d)."""
+        d, n = sdf.collider_sdf(collider, cstate, x)
+        return ContactQuery(x=x, distance=d, normal=n, velocity=sdf.point_velocity(cstate, x))
+
+    @staticmethod
+    def reaction(collider, cstate, query: ContactQuery, force: jax.Array) -> jax.Array:
+        """(d + n_rot,) total force [N] and torque [N m] about ``cstate.position``
+        of the forces (n, d) applied at the query points."""
+        x = query.x
+        tau = _cross(x.shape[-1], x - cstate.position.astype(x.dtype), force)
+        return jnp.concatenate([jnp.sum(force, 0), jnp.sum(tau, 0)])
+
+
+class _MethodInterface:
+    """The protocol of a collider that implements it as methods."""
+
+    @staticmethod
+    def query(collider, cstate, x):
+        return collider.contact_query(cstate, x)
+
+    @staticmethod
+    def reaction(collider, cstate, query, force):
+        return collider.contact_reaction(cstate, query, force)
+
+
+def collider_interface(collider):
+    """The protocol object (``query``, ``reaction``) that serves ``collider``.
+
+    ``sdf.Collider`` -> :class:`RigidInterface`; an object with
+    ``contact_query`` and ``contact_reaction`` methods -> those methods.
+
+    Raises:
+      TypeError for anything else.
+    """
+    if isinstance(collider, sdf.Collider):
+        return RigidInterface
+    if callable(getattr(collider, "contact_query", None)) and callable(getattr(collider, "contact_reaction", None)):
+        return _MethodInterface
+    raise TypeError(f"colliders: {type(collider).__name__} is neither an sdf.Collider nor implements "
+                    "contact_query / contact_reaction")
+
+
+def _query(col, cs, x) -> ContactQuery:
+    return collider_interface(col).query(col, cs, x)
+
+
+def _reaction(col, cs, query, force):
+    return collider_interface(col).reaction(col, cs, query, force)
 
 
 # ---------------------------------------------------------------------------
@@ -150,19 +340,6 @@ def _cross(dim, r, f):
     if dim == 2:
         return (r[..., 0] * f[..., 1] - r[..., 1] * f[..., 0])[..., None]
     return jnp.cross(r, f)
-
-
-def _wrench(dim, center, x, impulse, dt):
-    """Force and torque about ``center`` of impulses (n, d) applied at x (n, d)."""
-    f = impulse / dt
-    tau = _cross(dim, x - center.astype(x.dtype), f)
-    return jnp.concatenate([jnp.sum(f, 0), jnp.sum(tau, 0)])
-
-
-def _frame(collider, cstate, x):
-    d, n = sdf.collider_sdf(collider, cstate, x)
-    vc = sdf.point_velocity(cstate, x)
-    return d, n, vc
 
 
 def _blend_s(collider, d):
@@ -217,18 +394,26 @@ def scatter(model: mpm.Model, st: mpm.Stencil, r: jax.Array) -> jax.Array:
     return g.reshape(model.n_nodes, k)
 
 
+def _inv_mass(mass):
+    return jnp.where(mass > 0, 1.0 / jnp.where(mass > 0, mass, 1.0), 0.0)[:, None]
+
+
 # ---------------------------------------------------------------------------
-# the three models
+# GRID and PARTICLE
 # ---------------------------------------------------------------------------
 
 
-def grid_contact(model: mpm.Model, colliders, cstates, v, mass):
-    """GRID model on node velocities v (n_nodes, d); returns (v, wrenches)."""
+def _grid_contact(model: mpm.Model, colliders, cstates, v, mass):
+    """GRID model on node velocities v (n_nodes, d); returns (v, reactions).
+
+    Works on the whole (replicated) grid: its reactions need no shard sum.
+    """
     x = mpm.node_position(model, v.dtype)
     has_mass = mass > 0
-    wrenches = []
+    reactions = []
     for col, cs in zip(colliders, cstates):
-        d, n, vc = _frame(col, cs, x)
+        q = _query(col, cs, x)
+        d, n, vc = q.distance, q.normal, q.velocity
         s = _blend_s(col, d)
         active = has_mass & ((s > GRID_ACTIVE_S) | (d <= 0))
         v_rel = v - vc
@@ -237,21 +422,22 @@ def grid_contact(model: mpm.Model, colliders, cstates, v, mass):
         vt = _friction(vt, vn, jnp.asarray(col.friction, v.dtype))
         v_out = vc + (1.0 - s)[:, None] * v_rel + s[:, None] * vt
         v_new = jnp.where(active[:, None], v_out, v)
-        wrenches.append(_wrench(model.dim, cs.position, x, mass[:, None] * (v - v_new), model.dt))
+        reactions.append(_reaction(col, cs, q, mass[:, None] * (v - v_new) / model.dt))
         v = v_new
-    return v, jnp.stack(wrenches)
+    return v, tuple(reactions)
 
 
-def particle_impulse(model: mpm.Model, state: mpm.State, colliders, cstates, config: ContactConfig):
-    """PARTICLE model: penalty impulses (n, d) [N s] and wrenches."""
+def _particle_impulse(model: mpm.Model, state: mpm.State, colliders, cstates, config: ContactConfig):
+    """PARTICLE model: penalty impulses (n, d) [N s] and this shard's reactions."""
     x, v = state.x, state.v
     m = mpm.particle_mass(model)
     k = jnp.asarray(config.stiffness, x.dtype)
     dt = model.dt
     total = jnp.zeros_like(x)
-    wrenches = []
+    reactions = []
     for col, cs in zip(colliders, cstates):
-        d, n, vc = _frame(col, cs, x)
+        q = _query(col, cs, x)
+        d, n, vc = q.distance, q.normal, q.velocity
         c = d - jnp.asarray(col.d_hat, x.dtype)
         active = c < 0
         f_n = jnp.where(active, -k * m * c, 0.0)  # >= 0, along +n
@@ -263,24 +449,30 @@ def particle_impulse(model: mpm.Model, state: mpm.State, colliders, cstates, con
         f = f_n[:, None] * n - (f_t_mag * safe_div(1.0, vt_norm))[:, None] * vt
         J = f * dt
         total = total + J
-        wrenches.append(_wrench(model.dim, cs.position, x, -J, dt))
-    return total, jnp.stack(wrenches)
+        reactions.append(_reaction(col, cs, q, -J / dt))
+    return total, tuple(reactions)
 
 
-def particle_targets(model: mpm.Model, x, v_init, colliders, cstates, bands=None):
+# ---------------------------------------------------------------------------
+# FORECAST
+# ---------------------------------------------------------------------------
+
+
+def _particle_targets(model: mpm.Model, x, v_init, colliders, cstates, bands=None):
     """BC_p of the forecast model: target velocities and per-collider changes.
 
     Args:
       x, v_init: (n, d) start-of-step positions [m] and forecast velocities [m/s].
       bands: optional list of (n,) bool per collider, the band test d <= d_hat
         (computed here when omitted).
-    Returns (v_tgt (n, d), changes: list of (n, d) per collider, d (n_col, n)).
+    Returns (v_tgt (n, d), changes: list of (n, d) per collider, queries at x).
     """
     v = v_init
-    changes, dists = [], []
+    changes, queries = [], []
     dt = model.dt
     for c, (col, cs) in enumerate(zip(colliders, cstates)):
-        d, n, vc = _frame(col, cs, x)
+        q = _query(col, cs, x)
+        d, n, vc = q.distance, q.normal, q.velocity
         inband = d <= jnp.asarray(col.d_hat, x.dtype) if bands is None else bands[c]
         v_rel = v - vc
         vn = sum_last(v_rel * n)
@@ -289,17 +481,151 @@ def particle_targets(model: mpm.Model, x, v_init, colliders, cstates, bands=None
         s = _blend_s(col, d)[:, None]
         v_bl = s * v_out + (1.0 - s) * v
         v1 = jnp.where((inband & (vn < 0))[:, None], v_bl, v)
-        d_star, n_star = sdf.collider_sdf(col, cs, x + dt * v1)
-        push = jnp.where(inband & (d_star < 0), d_star / dt, 0.0)
-        v2 = v1 - push[:, None] * n_star
+        q_star = _query(col, cs, x + dt * v1)
+        push = jnp.where(inband & (q_star.distance < 0), q_star.distance / dt, 0.0)
+        v2 = v1 - push[:, None] * q_star.normal
         v_new = jnp.where(inband[:, None], v2, v)
         changes.append(v - v_new)
-        dists.append(d)
+        queries.append(q)
         v = v_new
-    return v, changes, jnp.stack(dists)
+    return v, changes, queries
 
 
-def _correct(model, st, v_hat, v_init, v_tgt, mass, config: ContactConfig):
+def _split_reactions(model, queries, m, dv, changes, dists, colliders, cstates):
+    """This shard's reactions from each particle's momentum change m dv (n, d).
+
+    A particle's change is shared by its per-collider target changes (the
+    projection on their sum); a particle no collider targeted goes to its
+    nearest collider.  The shares of a particle add up to one.
+    """
+    ch = jnp.stack(changes)  # (n_col, n, d) target changes (v_before - v_after)
+    tot = jnp.sum(ch, 0)
+    tot2 = jnp.sum(tot * tot, -1)
+    share = safe_div(jnp.sum(ch * tot[None], -1), tot2[None])  # (n_col, n)
+    nearest = jax.nn.one_hot(jnp.argmin(dists, 0), len(cstates), dtype=dv.dtype).T
+    share = jnp.where(tot2[None] > 0, share, nearest)
+    return tuple(_reaction(col, cs, q, -(share[c] * m)[:, None] * dv / model.dt)
+                 for c, (col, cs, q) in enumerate(zip(colliders, cstates, queries)))
+
+
+def _node_reaction(model, col, cs, mass, delta):
+    """A single collider's reaction from the grid momentum change m_i delta_i of the correction."""
+    xg = mpm.node_position(model, delta.dtype)
+    return _reaction(col, cs, _query(col, cs, xg), -mass[:, None] * delta / model.dt)
+
+
+def _band_queries(colliders, cstates, x):
+    """Per-collider queries at x, band tests d <= d_hat (n,) and distances (n_col, n)."""
+    queries = [_query(col, cs, x) for col, cs in zip(colliders, cstates)]
+    bands = [q.distance <= jnp.asarray(col.d_hat, x.dtype) for col, q in zip(colliders, queries)]
+    return queries, bands, jnp.stack([q.distance for q in queries])
+
+
+def _one_step_full(model, state, st, v_hat, colliders, cstates, config):
+    """This shard's part of one descent step on every particle: the residual
+    scatter W (m r) (or W r), eq. 4 before, and what the reactions need."""
+    x = state.x
+    v_init = interpolate(model, st, v_hat)
+    v_tgt, changes, queries = _particle_targets(model, x, v_init, colliders, cstates)
+    r = v_init - v_tgt  # zero outside the bands
+    m_p = mpm.particle_mass(model)[:, None]
+    return _one_step_out(model, config, colliders, cstates, st, x, r, m_p, queries, changes, lambda a: a)
+
+
+def _one_step_band(model, state, st, v_hat, colliders, cstates, config, bands, any_band, capacity):
+    """``_one_step_full`` on the (at most ``capacity``) band particles only.
+
+    The residual W^T v_hat - v_tgt of eq. 4 is zero outside the band, so only
+    band particles need the forecast G2P, BC_p and the residual scatter.
+    """
+    x = state.x
+    n = x.shape[0]
+    idx_set = _compact(any_band, capacity)  # n: padding, dropped by sets
+    valid = idx_set < n
+    idx = jnp.minimum(idx_set, n - 1)  # padding gathers a real particle, masked below
+    xb = x[idx]
+    sub = mpm.stencil(model, xb)  # recomputed from xb: same values as gathering st, fewer kernels
+    v_init = interpolate(model, sub, v_hat)
+    # with one collider every buffered particle is in its band
+    bb = [valid] if len(bands) == 1 else [b[idx] & valid for b in bands]
+    v_tgt, changes, queries = _particle_targets(model, xb, v_init, colliders, cstates, bands=bb)
+    r = jnp.where(valid[:, None], v_init - v_tgt, 0.0)
+    m_b = mpm.particle_mass(model)[idx][:, None]
+
+    def to_all(a):  # band rows (capacity, d) -> all particles (n, d), zero elsewhere
+        return jnp.zeros_like(x).at[idx_set].set(a, mode="drop")
+
+    return _one_step_out(model, config, colliders, cstates, sub, xb, r, m_b, queries, changes, to_all)
+
+
+def _one_step_out(model, config, colliders, cstates, st, x, r, m, queries, changes, to_all):
+    """The per-shard outputs of a one-step branch (same structure for every branch)."""
+    out = dict(Wr=scatter(model, st, m * r) if config.normalize else scatter(model, st, r),
+               eq4_before=jnp.sum(r**2))
+    if len(colliders) == 1 and config.normalize:
+        # The node impulses -m_i delta_i = alpha W (m r) sum to alpha sum_p m_p r_p,
+        # and their moment to that of the particles (sum_i w_ip x_i = x_p for
+        # quadratic B-splines): the reaction is computed on the particles.
+        alpha = jnp.asarray(config.alpha, r.dtype)
+        out["reaction"] = _reaction(colliders[0], cstates[0], queries[0], alpha * m * r / model.dt)
+    if len(colliders) > 1:
+        out["changes"] = [to_all(c) for c in changes]
+    if config.diagnostics:
+        out["r"] = to_all(r)
+    return out
+
+
+def _forecast_one_step(model, state, st, v_hat, mass, colliders, cstates, config, shards):
+    """FORECAST with one descent step (the default), on the band particles
+    where ``config.band_capacity`` > 0; returns (v, reactions, aux).
+
+    The band particles are gathered into the smallest static buffer that holds
+    them (``band_buffer_sizes``: up to BAND_TIERS sizes, halving from
+    ceil(band_capacity n)); when more are in the band than the largest buffer
+    holds, the step falls back to all particles (``lax.switch``), so the result
+    never depends on the buffers.  Under ``jax.vmap`` with a batched scene the
+    switch index is batched and every branch runs: there ``band_capacity=0``
+    (the all-particle path alone) is the cheaper choice.  With shards each
+    shard picks its own buffer; the shard sums come after the switch.
+    """
+    x = state.x
+    n = x.shape[0]
+    need_queries = config.band_capacity > 0 or len(colliders) > 1
+    queries, bands, dists = _band_queries(colliders, cstates, x) if need_queries else (None, None, None)
+    full = functools.partial(_one_step_full, model, state, st, v_hat, colliders, cstates, config)
+    if config.band_capacity > 0:
+        sizes = band_buffer_sizes(n, config.band_capacity)
+        any_band = jnp.any(jnp.stack(bands), 0)
+        branches = [functools.partial(_one_step_band, model, state, st, v_hat, colliders, cstates, config,
+                                      bands, any_band, size) for size in sizes]
+        if sizes[-1] < n:
+            branches.append(full)
+        if len(branches) == 1:
+            out = branches[0]()
+        else:
+            count = jnp.sum(any_band.astype(jnp.int32))
+            tier = jnp.sum((count > jnp.asarray(sizes, jnp.int32)).astype(jnp.int32))  # first buffer that fits
+            out = jax.lax.switch(tier, branches)
+    else:
+        out = full()
+    alpha = jnp.asarray(config.alpha, v_hat.dtype)
+    Wr = shards.psum(out["Wr"])
+    delta = -alpha * _inv_mass(mass) * Wr if config.normalize else -alpha * Wr
+    v = v_hat + delta
+    aux = {}
+    if config.diagnostics:
+        eq_after = jnp.sum((interpolate(model, st, delta) + out["r"]) ** 2)  # W^T v - v_tgt
+        aux = dict(eq4_before=shards.psum(out["eq4_before"]), eq4_after=shards.psum(eq_after))
+    if len(colliders) == 1:
+        if config.normalize:
+            return v, (shards.psum(out["reaction"]),), aux
+        return v, (_node_reaction(model, colliders[0], cstates[0], mass, delta),), aux
+    dv = interpolate(model, st, delta)
+    reactions = _split_reactions(model, queries, mpm.particle_mass(model), dv, out["changes"], dists, colliders, cstates)
+    return v, shards.psum(reactions), aux
+
+
+def _correct(model, st, v_hat, v_init, v_tgt, mass, config: ContactConfig, shards):
     """Correct grid velocities towards argmin ||W^T v - v_tgt||^2 (eq. 4).
 
     With ``normalize`` the objective is mass-weighted, sum_p m_p |.|^2, and the
@@ -311,11 +637,10 @@ def _correct(model, st, v_hat, v_init, v_tgt, mass, config: ContactConfig):
     alpha = jnp.asarray(config.alpha, v_hat.dtype)
     if config.normalize:
         m_p = mpm.particle_mass(model)[:, None]
-        inv_m = jnp.where(mass > 0, 1.0 / jnp.where(mass > 0, mass, 1.0), 0.0)[:, None]
-        Wr = lambda r: scatter(model, st, m_p * r)  # noqa: E731
-        D = inv_m
+        Wr = lambda r: shards.psum(scatter(model, st, m_p * r))  # noqa: E731
+        D = _inv_mass(mass)
     else:
-        Wr = lambda r: scatter(model, st, r)  # noqa: E731
+        Wr = lambda r: shards.psum(scatter(model, st, r))  # noqa: E731
         D = 1.0
     r = v_init - v_tgt  # residual W^T v_hat - v_tgt
     if config.solver == "descent":
@@ -325,7 +650,8 @@ def _correct(model, st, v_hat, v_init, v_tgt, mass, config: ContactConfig):
                 r = interpolate(model, st, v) - v_tgt
             v = v - alpha * D * Wr(r)
         return v
-    # Preconditioned CG on the normal equations (W M W^T) delta = W M (v_tgt - W^T v_hat).
+    # Preconditioned CG on the normal equations (W M W^T) delta = W M (v_tgt - W^T v_hat);
+    # grid vectors are replicated over the shards, so their dot products need no sum.
     b = -Wr(r)
     delta = jnp.zeros_like(v_hat)
     res = b
@@ -345,108 +671,31 @@ def _correct(model, st, v_hat, v_init, v_tgt, mass, config: ContactConfig):
     return v_hat + delta
 
 
-def _split_wrenches(model, x, m, dv, changes, dists, cstates, dt):
-    """Per-collider wrenches from each particle's momentum change m dv (n, d).
-
-    A particle's change is shared by its per-collider target changes (the
-    projection on their sum); a particle no collider targeted goes to its
-    nearest collider.  The shares of a particle add up to one.
-    """
-    ch = jnp.stack(changes)  # (n_col, n, d) target changes (v_before - v_after)
-    tot = jnp.sum(ch, 0)
-    tot2 = jnp.sum(tot * tot, -1)
-    share = safe_div(jnp.sum(ch * tot[None], -1), tot2[None])  # (n_col, n)
-    nearest = jax.nn.one_hot(jnp.argmin(dists, 0), len(cstates), dtype=dv.dtype).T
-    share = jnp.where(tot2[None] > 0, share, nearest)
-    return jnp.stack([
-        _wrench(model.dim, cs.position, x, -(share[c] * m)[:, None] * dv, dt) for c, cs in enumerate(cstates)
-    ])
-
-
-def _forecast_full(model, state, st, v_hat, mass, colliders, cstates, config):
-    """FORECAST on every particle (any solver and iteration count)."""
+def _forecast_iterative(model, state, st, v_hat, mass, colliders, cstates, config, shards):
+    """FORECAST with several descent steps or CG, on every particle."""
     x = state.x
     v_init = interpolate(model, st, v_hat)
-    v_tgt, changes, dists = particle_targets(model, x, v_init, colliders, cstates)
-    v = _correct(model, st, v_hat, v_init, v_tgt, mass, config)
+    v_tgt, changes, queries = _particle_targets(model, x, v_init, colliders, cstates)
+    v = _correct(model, st, v_hat, v_init, v_tgt, mass, config, shards)
     delta = v - v_hat
     aux = {}
     if config.diagnostics:
-        aux["eq4_before"] = jnp.sum((v_init - v_tgt) ** 2)
-        aux["eq4_after"] = jnp.sum((interpolate(model, st, v) - v_tgt) ** 2)
+        aux["eq4_before"] = shards.psum(jnp.sum((v_init - v_tgt) ** 2))
+        aux["eq4_after"] = shards.psum(jnp.sum((interpolate(model, st, v) - v_tgt) ** 2))
     if len(colliders) == 1:
-        xg = mpm.node_position(model, v.dtype)
-        w = _wrench(model.dim, cstates[0].position, xg, -mass[:, None] * delta, model.dt)
-        return v, w[None], aux
+        return v, (_node_reaction(model, colliders[0], cstates[0], mass, delta),), aux
     dv = interpolate(model, st, delta)
-    return v, _split_wrenches(model, x, mpm.particle_mass(model), dv, changes, dists, cstates, model.dt), aux
-
-
-def _band_masks(colliders, cstates, x):
-    """Per-collider band tests d <= d_hat (n,) and distances (n_col, n)."""
-    bands, dists = [], []
-    for col, cs in zip(colliders, cstates):
-        d, _ = sdf.collider_sdf(col, cs, x)
-        bands.append(d <= jnp.asarray(col.d_hat, x.dtype))
-        dists.append(d)
-    return bands, jnp.stack(dists)
-
-
-def _forecast_band(model, state, st, v_hat, mass, colliders, cstates, config, bands, any_band, dists, capacity):
-    """One descent step of FORECAST on the (at most ``capacity``) band particles.
-
-    Exactly ``_forecast_full`` with one descent step: the residual
-    W^T v_hat - v_tgt of eq. 4 is zero outside the band, so only band
-    particles need the forecast G2P, BC_p and the residual scatter.
-    """
-    x = state.x
-    n = x.shape[0]
-    idx_set = _compact(any_band, capacity)  # n: padding, dropped by sets
-    valid = idx_set < n
-    idx = jnp.minimum(idx_set, n - 1)  # padding gathers a real particle, masked below
-    xb = x[idx]
-    sub = mpm.stencil(model, xb)  # recomputed from xb: same values as gathering st, fewer kernels
-    v_init = interpolate(model, sub, v_hat)
-    # with one collider every buffered particle is in its band
-    bb = [valid] if len(bands) == 1 else [b[idx] & valid for b in bands]
-    v_tgt, changes, _ = particle_targets(model, xb, v_init, colliders, cstates, bands=bb)
-    r = jnp.where(valid[:, None], v_init - v_tgt, 0.0)
-    alpha = jnp.asarray(config.alpha, v_hat.dtype)
-    if config.normalize:
-        m_b = mpm.particle_mass(model)[idx][:, None]
-        inv_m = jnp.where(mass > 0, 1.0 / jnp.where(mass > 0, mass, 1.0), 0.0)[:, None]
-        delta = -alpha * inv_m * scatter(model, sub, m_b * r)
-    else:
-        delta = -alpha * scatter(model, sub, r)
-    v = v_hat + delta
-    aux = {}
-    if config.diagnostics:
-        aux["eq4_before"] = jnp.sum(r**2)
-        res = interpolate(model, st, delta).at[idx_set].add(r, mode="drop")  # W^T v - v_tgt
-        aux["eq4_after"] = jnp.sum(res**2)
-    if len(colliders) == 1 and config.normalize:
-        # The node impulses -m_i delta_i = alpha W (m_b r) sum to alpha sum_p m_p r_p,
-        # and their moment to that of the particles (sum_i w_ip x_i = x_p for
-        # quadratic B-splines): the wrench is computed on the band particles.
-        w = _wrench(model.dim, cstates[0].position, xb, alpha * m_b * r, model.dt)
-        return v, w[None], aux
-    if len(colliders) == 1:
-        xg = mpm.node_position(model, v.dtype)
-        w = _wrench(model.dim, cstates[0].position, xg, -mass[:, None] * delta, model.dt)
-        return v, w[None], aux
-    dv = interpolate(model, st, delta)
-    full_changes = [jnp.zeros_like(x).at[idx_set].set(c, mode="drop") for c in changes]
-    return v, _split_wrenches(model, x, mpm.particle_mass(model), dv, full_changes, dists, cstates, model.dt), aux
+    dists = jnp.stack([q.distance for q in queries])
+    reactions = _split_reactions(model, queries, mpm.particle_mass(model), dv, changes, dists, colliders, cstates)
+    return v, shards.psum(reactions), aux
 
 
 def _compact(mask: jax.Array, size: int) -> jax.Array:
     """(size,) int32 indices of the True entries of mask (n,) in order, padded with n.
 
     ``jnp.nonzero(mask, size=size)`` without XLA:CPU's slow cumsum (a reduce
-    window, ~110 us for 14k entries here, nonzero ~300 us): the prefix count
-    is two small triangular matmuls over 64-blocks with constant triangles
-    (~20 us; 128-blocks ~30 us, 256 ~70 us), exact in float32 below 2^24
-    entries.
+    window): the prefix count is two small triangular matmuls over 64-blocks
+    with constant triangles, exact in float32 below 2^24 entries.
     """
     n = mask.shape[0]
     if n >= 2**24:
@@ -471,7 +720,8 @@ BAND_MIN_BUFFER = 256
 
 
 def band_buffer_sizes(n: int, band_capacity: float) -> tuple:
-    """Static band buffer sizes (ascending) of the one-step forecast for n particles."""
+    """Static band buffer sizes (ascending) of the one-step forecast for n particles
+    (per shard in a sharded scene)."""
     top = max(1, min(n, int(math.ceil(band_capacity * n))))
     sizes = {top}
     for k in range(1, BAND_TIERS):
@@ -481,89 +731,99 @@ def band_buffer_sizes(n: int, band_capacity: float) -> tuple:
     return tuple(sorted(sizes))
 
 
-def forecast_contact(model: mpm.Model, state: mpm.State, st, v_hat, mass, colliders, cstates, config):
-    """FORECAST model on the walled grid velocities v_hat; returns (v, wrenches, aux).
-
-    With one descent step and ``config.band_capacity`` > 0 the forecast works
-    on the band particles only, gathered into the smallest static buffer that
-    holds them (``band_buffer_sizes``: up to BAND_TIERS sizes, halving from
-    ceil(band_capacity n)); the band work costs in proportion to the buffer.
-    When more particles are in the band than the largest buffer holds, the
-    step falls back to the all-particle path (``lax.switch``), so the result
-    never depends on the buffers.  Under ``jax.vmap`` with a batched scene the
-    switch index is batched and every branch runs: there ``band_capacity=0``
-    (the all-particle path alone) is the cheaper choice.
-    """
-    one_step = config.solver == "descent" and config.iterations == 1
-    if not (one_step and config.band_capacity > 0):
-        return _forecast_full(model, state, st, v_hat, mass, colliders, cstates, config)
-    n = state.x.shape[0]
-    sizes = band_buffer_sizes(n, config.band_capacity)
-    bands, dists = _band_masks(colliders, cstates, state.x)
-    any_band = jnp.any(jnp.stack(bands), 0)
-
-    branches = [functools.partial(_forecast_band, model, state, st, v_hat, mass, colliders, cstates, config,
-                                  bands, any_band, dists, size) for size in sizes]
-    if sizes[-1] < n:
-        branches.append(functools.partial(_forecast_full, model, state, st, v_hat, mass, colliders, cstates, config))
-    if len(branches) == 1:
-        return branches[0]()
-    count = jnp.sum(any_band.astype(jnp.int32))
-    tier = jnp.sum((count > jnp.asarray(sizes, jnp.int32)).astype(jnp.int32))  # first buffer that fits
-    return jax.lax.switch(tier, branches)
-
-
 # ---------------------------------------------------------------------------
 # one coupled MPM substep
 # ---------------------------------------------------------------------------
 
 
-def step(
-    model: mpm.Model,
-    state: mpm.State,
-    colliders: Sequence[sdf.Collider] = (),
-    cstates: Sequence[sdf.ColliderState] = (),
-    config: Optional[ContactConfig] = None,
-    action: Optional[jax.Array] = None,
-):
-    """One MPM substep with contact against posed rigid colliders.
-
-    Args:
-      model, state: the MPM model and state.
-      colliders: tuple of ``sdf.Collider`` (shape, friction, d_hat, beta).
-      cstates: tuple of ``sdf.ColliderState`` (pose and velocities), held
-        fixed during the substep.
-      config: ContactConfig (default: forecast, one normalised step).
-      action: optional MPM control forces (n_groups, d) [N].
-    Returns:
-      (new state, wrenches (n_colliders, d + n_rot) [N, N m], aux dict).
-      aux holds "eq4_before"/"eq4_after" when config.diagnostics.
-    """
-    colliders, cstates = tuple(colliders), tuple(cstates)
-    if len(colliders) != len(cstates):
-        raise ValueError(f"cstates: {len(cstates)} states for {len(colliders)} colliders")
-    n_rot = 3 if model.dim == 3 else 1
-    if not colliders:
-        return mpm.step(model, state, action), jnp.zeros((0, model.dim + n_rot), state.x.dtype), {}
-    config = config or ContactConfig.create()
+def _step_local(model, state, action, f_ext, colliders, cstates, config, *, shards):
+    """One contact substep on the particles of one shard (all of them when unsharded)."""
     kind = ContactModel(config.kind)
     st = mpm.stencil(model, state.x)
     F_new, tau = mpm.constitutive(model, state.F, state.C)
-    impulse = mpm.action_impulse(model, state, action)
+    impulse = mpm.external_impulse(model, state, action, f_ext)
     aux = {}
     if kind == ContactModel.PARTICLE:
-        J, wrenches = particle_impulse(model, state, colliders, cstates, config)
+        J, reactions = _particle_impulse(model, state, colliders, cstates, config)
+        reactions = shards.psum(reactions)
         impulse = J if impulse is None else impulse + J
-    grid = mpm.p2g(model, state, st, tau, impulse)
-    v, mass = mpm.grid_momentum_to_velocity(model, grid)
+    grid = shards.psum(mpm.p2g(model, state, st, tau, impulse))
+    v, mass = mpm.grid_momentum_to_velocity(model, grid, mpm.mean_particle_mass(model, shards))
     if kind == ContactModel.GRID:
-        v, wrenches = grid_contact(model, colliders, cstates, v, mass)
+        v, reactions = _grid_contact(model, colliders, cstates, v, mass)
         v = mpm.apply_walls(model, v)
     elif kind == ContactModel.PARTICLE:
         v = mpm.apply_walls(model, v)
     else:
         v = mpm.apply_walls(model, v)
-        v, wrenches, aux = forecast_contact(model, state, st, v, mass, colliders, cstates, config)
+        one_step = config.solver == "descent" and config.iterations == 1
+        forecast = _forecast_one_step if one_step else _forecast_iterative
+        v, reactions, aux = forecast(model, state, st, v, mass, colliders, cstates, config, shards)
         if config.reapply_walls:
             v = mpm.apply_walls(model, v)
-    return mpm.g2p(model, state, st, v, F_new), wrenches, aux
+    return mpm.g2p(model, state, st, v, F_new), (tuple(reactions), aux)
+
+
+def step_with_info(
+    model: mpm.Model,
+    state: mpm.State,
+    colliders: Sequence[Any] = (),
+    cstates: Sequence[Any] = (),
+    config: Optional[ContactConfig] = None,
+    action: Optional[jax.Array] = None,
+    f_ext: Optional[jax.Array] = None,
+):
+    """One MPM substep with contact, plus diagnostics.
+
+    Args:
+      model, state: the MPM model and state.
+      colliders: tuple of colliders (``sdf.Collider``, or any collider
+        implementing the protocol of the module docstring).
+      cstates: tuple of their states (``sdf.ColliderState`` for rigid ones),
+        held fixed during the substep.
+      config: ContactConfig (default: forecast, one normalised step).
+      action: optional (n_groups, d) force [N] on every particle of each group.
+      f_ext: optional (n_particles, d) external force [N] per particle.
+    Returns:
+      (new state, reactions, aux): reactions a tuple with one entry per
+      collider (rigid: (d + n_rot,) [force N, torque N m] about
+      ``cstate.position``); aux a dict, with "eq4_before"/"eq4_after" (the
+      eq. 4 objective) when ``config.diagnostics`` and the model is FORECAST.
+    Raises:
+      ValueError if the numbers of colliders and states differ or a control
+      has the wrong shape; TypeError for an unsupported collider.
+    """
+    colliders, cstates = tuple(colliders), tuple(cstates)
+    if len(colliders) != len(cstates):
+        raise ValueError(f"cstates: {len(cstates)} states for {len(colliders)} colliders")
+    mpm.check_controls(model, action, f_ext)
+    if not colliders:
+        return mpm.step(model, state, action, f_ext), (), {}
+    for col in colliders:
+        collider_interface(col)
+    config = config or ContactConfig.create()
+    new_state, (reactions, aux) = mpm.map_particle_shards(
+        model, _step_local, state, action, f_ext, colliders, cstates, config, particle_args=(1,))
+    return new_state, reactions, aux
+
+
+def step(
+    model: mpm.Model,
+    state: mpm.State,
+    colliders: Sequence[Any] = (),
+    cstates: Sequence[Any] = (),
+    config: Optional[ContactConfig] = None,
+    action: Optional[jax.Array] = None,
+    f_ext: Optional[jax.Array] = None,
+):
+    """One MPM substep with contact against the colliders at ``cstates``.
+
+    Same arguments as :func:`step_with_info`.
+
+    Returns:
+      (new mpm.State, reactions): a tuple with one reaction per collider
+      (rigid: (d + n_rot,) [force N, torque N m], world frame, torque about
+      ``cstate.position``).
+    """
+    new_state, reactions, _ = step_with_info(model, state, colliders, cstates, config, action, f_ext)
+    return new_state, reactions

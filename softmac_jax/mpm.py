@@ -16,7 +16,20 @@ two-way rigid body coupling" (SIGGRAPH 2018), with APIC affine velocities
 5. ``g2p``:          v_p = sum_i w_ip v_i, C_p = (4/dx^2) sum_i w_ip v_i (x)
    (x_i - x_p), x_p += dt v_p (eq. 3).
 
-Contact with colliders (``contact.py``) composes these stages.
+The step contract (shared with the cloth and articulated engines)::
+
+    step(model, state, action=None, f_ext=None) -> State
+    rollout(model, state, actions=None, f_ext=None, n_steps=None, *,
+            checkpoint="none", observe=None) -> (final State, observations)
+
+* ``action``: (n_groups, d) force [N] applied to *every* particle of each
+  control group (``Model.particle_group``; particles of group -1 get none).
+* ``f_ext``: (n_particles, d) external force [N] on each particle.
+* Both enter P2G as the impulse f_p dt, added together.
+
+Contact with colliders (``softmac_jax.contact``) is a coupling stage built
+from the same stages; it runs sharded like ``step`` through
+:func:`map_particle_shards`.
 
 Materials (per particle, several in one scene):
 
@@ -40,27 +53,28 @@ decomposition (``math.polar_rotation``, analytic adjoint) instead, falling back
 to the signed SVD for the whole substep (``lax.cond``) when some det F is small
 or R is unconverged.
 
-Performance notes (XLA:CPU; the benchmarks are in ``benchmarks/``): the
-"window" P2G is one scatter-add of each particle's 3^d x (d + 1) block; G2P
-gathers 3^d rows.  Both have hand-written VJPs (``_window_p2g``,
-``_window_g2p``): the P2G cotangent is 3^d row gathers, the G2P grid cotangent
-one window scatter, instead of autodiff's window gather / 3^d row scatters and
-short reductions.  ``sort_by_cell`` reorders particles by cell.
-``Model.particle_shards`` = k > 1 splits the particles over k local devices
-inside ``step`` (``shard_map``; each device scatters its particles into its own
-grid copy, the copies are summed with ``psum``): on XLA:CPU this is what uses
-several cores (see SHARD_MIN_PARTICLES).
+Parameters: ``get_params(model)`` returns a :class:`Params` pytree (material
+parameters, dt, gravity, particle volumes, wall friction) and
+``apply_params(model, params)`` puts it back, so that gradients (and optax)
+can work on physical parameters.  Static structure (dimension, grid size,
+walls, material kinds, sharding) lives in ``Model``'s static fields; changing
+one recompiles.
+
+Particle sharding: ``Model.particle_shards`` = k > 1 splits the particles over
+k local devices inside ``step`` (``shard_map``): each device scatters its
+particles into its own copy of the grid, the copies are summed (``psum``) and
+every device updates the whole grid.  The result equals k = 1 up to the order
+of that sum.  On XLA:CPU this is how one substep uses several cores (see
+``default_particle_shards``).
 
 Units: SI (m, s, kg, Pa).  In 2D, "volume" is area [m^2] and densities are
-[kg/m^2]; stresses then carry [N/m].
-
-Static structure lives in ``Model``'s static fields (dimension, grid size,
-walls, material kinds); everything differentiable (dt, gravity, material
-parameters, particle volumes) is a pytree leaf.
+[kg/m^2]; stresses then carry [N/m].  Measurements behind the implementation
+choices are in ``docs/mpm.md``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from functools import partial
 import itertools
@@ -97,44 +111,33 @@ class Wall(enum.IntEnum):
 
 
 _SVD_KINDS = (Material.ELASTIC, Material.PLASTIC, Material.SAND)
-# Empty-node threshold, relative to the mean particle mass: dividing momentum by
-# nearly-empty node masses gives NaN gradients in float32 (pitfalls.md).  On a
-# 3,375-particle block on a 128^3 float32 grid every gradient entry was NaN with
-# no threshold and finite with 1e-12, 1e-6 or 1e-3 (tests/test_mpm.py); 1e-3
-# dropped enough fringe-node momentum to put the float32 free-fall centre of
-# mass 2.7e-4 (relative) off the recurrence, 1e-6 keeps it at 7e-8.  The
-# momentum such a node holds is dropped, so the threshold stays far below the
-# round-off of any physical figure.
+#: Empty-node threshold per float width (32/64 bits), relative to the mean
+#: particle mass: nodes lighter than this are empty (no velocity, no gravity).
+#: Dividing momentum by nearly-empty node masses gives NaN gradients in float32
+#: on fine grids; the momentum such a node holds is dropped, so the threshold
+#: stays far below the round-off of any physical figure (docs/mpm.md).
 EMPTY_NODE_MASS_RATIO = {32: 1e-6, 64: 1e-12}
-# Singular values are floored here inside the log-strain return mappings.
+#: Singular values are floored here inside the log-strain return mappings.
 LOG_STRAIN_SIGMA_MIN = 0.05
+#: Floor of J = det F in the liquid and Neo-Hookean stresses.
 LIQUID_J_MIN = 1e-3
-# Fixed-corotated particles use a Newton polar decomposition (much cheaper than
-# the SVD on CPU) while every det F_trial exceeds POLAR_DET_MIN and the last
-# Newton step changed no entry by more than POLAR_CHANGE_TOL (the error of R is
-# about its square); otherwise the whole substep falls back to the signed SVD
-# (inverted or nearly singular elements need its signed singular values).
+#: Fixed-corotated particles use a Newton polar decomposition (much cheaper than
+#: the SVD on CPU) while every det F_trial exceeds POLAR_DET_MIN and the last
+#: Newton step changed no entry by more than POLAR_CHANGE_TOL (the error of R is
+#: about its square); otherwise the whole substep falls back to the signed SVD
+#: (inverted or nearly singular elements need its signed singular values).
 POLAR_DET_MIN = 0.05
 POLAR_CHANGE_TOL = {32: 3e-4, 64: 1e-7}
+#: P2G formulations (``Model.p2g_mode``); all give the same grid up to round-off.
 P2G_MODES = ("window", "scatter", "segment_sum", "fused", "gather")
-# Particle sharding (``Model.particle_shards``): with k > 1, ``step`` splits the
-# particles over k local devices (shard_map): each device runs the particle
-# stages on its n/k particles and scatters them into its own copy of the grid;
-# the grids are summed (psum) and every device updates the whole grid.  On
-# XLA:CPU this is the way to use several cores: its intra-op threading of the
-# single-device step gained nothing on the 2-core machine here (32 ms per 3D
-# 64^3 / 64k substep on one core vs 35 ms on two), while two CPU devices ran
-# the same substep 1.36x faster.  The automatic choice shards only scenes of
-# at least SHARD_MIN_PARTICLES per device: forward, 2 devices vs 1, same
-# process: 3D 16^3 / 1,000 particles 0.55 vs 0.55 ms/substep, 32^3 / 4,096: 1.88 vs
-# 2.01, 8,000: 3.39 vs 5.10; 2D 128^2 / 14,884: 1.61 vs 2.39.  The gain depends on
-# the machine's state: in benchmarks/results/mpm_throughput_3d64.json (3D 64^3 /
-# 64k) the float32 forward was 1.77 M particle-substeps/s sharded vs 1.80 M on one
-# device, forward+backward 20.0 vs 22.0 s, float64 forward 0.99 vs 0.77 M.
+#: Mesh axis name of the particle shards (``map_particle_shards``).
 SHARD_AXIS = "particles"
+#: ``default_particle_shards`` shards a scene only with at least this many
+#: particles per device (below it the extra grid copy and sum cost more than
+#: the split saves; measurements in docs/mpm.md).
 SHARD_MIN_PARTICLES = 2048
-# Particles per cell the "gather" P2G can hold (2 per cell per axis at rest);
-# a fuller cell makes that P2G return NaN rather than drop mass silently.
+#: Particles per cell the "gather" P2G can hold (2 per cell per axis at rest);
+#: a fuller cell makes that P2G return NaN rather than drop mass silently.
 GATHER_CELL_CAPACITY = {2: 16, 3: 32}
 
 
@@ -163,6 +166,9 @@ class MaterialParams:
 class Model:
     """Static grid/scene description plus differentiable parameters.
 
+    Build with :func:`make_model` (validated); the differentiable leaves are
+    read and replaced together with :func:`get_params` / :func:`apply_params`.
+
     Attributes:
       dim:            static, 2 or 3
       n_grid:         static, nodes per axis (d,)
@@ -188,7 +194,7 @@ class Model:
       dt:             () substep [s]
       gravity:        (d,) [m/s^2]
       wall_friction:  () Coulomb coefficient of FRICTION walls
-      params:         MaterialParams
+      materials:      MaterialParams, one entry per material slot
       particle_material: (n,) int32 slot of each particle
       particle_vol:   (n,) initial volume V_p [m^d]
       particle_group: (n,) int32 control group of each particle (-1: none)
@@ -208,7 +214,7 @@ class Model:
     dt: jax.Array = None
     gravity: jax.Array = None
     wall_friction: jax.Array = None
-    params: MaterialParams = None
+    materials: MaterialParams = None
     particle_material: jax.Array = None
     particle_vol: jax.Array = None
     particle_group: jax.Array = None
@@ -220,6 +226,29 @@ class Model:
     @property
     def n_particles(self) -> int:
         return int(self.particle_vol.shape[0])
+
+
+@pytree_dataclass
+class Params:
+    """The differentiable physical parameters of a ``Model`` (arrays only).
+
+    ``get_params(model)`` reads them, ``apply_params(model, params)`` writes
+    them back (shape-checked), so that ``jax.grad`` or an optax optimiser can
+    work on this pytree alone.
+
+    Attributes:
+      materials:     MaterialParams, (n_mat,) per field
+      dt:            () substep [s]
+      gravity:       (d,) gravitational acceleration [m/s^2]
+      particle_vol:  (n,) initial particle volumes V_p [m^d] (masses are rho V_p)
+      wall_friction: () Coulomb coefficient of the FRICTION walls
+    """
+
+    materials: MaterialParams
+    dt: jax.Array
+    gravity: jax.Array
+    particle_vol: jax.Array
+    wall_friction: jax.Array
 
 
 @pytree_dataclass
@@ -267,7 +296,47 @@ def lame(params: MaterialParams):
 
 def particle_mass(model: Model) -> jax.Array:
     """(n,) particle masses m_p = rho V_p [kg]."""
-    return model.params.rho[model.particle_material] * model.particle_vol
+    return model.materials.rho[model.particle_material] * model.particle_vol
+
+
+def get_params(model: Model) -> Params:
+    """The model's differentiable parameters as one :class:`Params` pytree."""
+    return Params(materials=model.materials, dt=model.dt, gravity=model.gravity,
+                  particle_vol=model.particle_vol, wall_friction=model.wall_friction)
+
+
+def apply_params(model: Model, params: Params) -> Model:
+    """The model with the parameters of ``params`` (from :func:`get_params`).
+
+    Every leaf must have the shape of the model's (materials (n_mat,), dt (),
+    gravity (d,), particle_vol (n,), wall_friction ()); leaves are cast to the
+    model's float dtype.
+
+    Raises:
+      TypeError if ``params`` is not a :class:`Params`; ValueError naming the
+      field whose shape does not match.
+    """
+    if not isinstance(params, Params):
+        raise TypeError(f"params: expected mpm.Params (see mpm.get_params), got {type(params).__name__}")
+    dtype = model.dt.dtype
+
+    def check(name, value, ref):
+        value = jnp.asarray(value)
+        if value.shape != ref.shape:
+            raise ValueError(f"params.{name}: expected shape {ref.shape}, got {value.shape}")
+        return value.astype(dtype)
+
+    if not isinstance(params.materials, MaterialParams):
+        raise TypeError(f"params.materials: expected mpm.MaterialParams, got {type(params.materials).__name__}")
+    mats = {f: check(f"materials.{f}", getattr(params.materials, f), getattr(model.materials, f))
+            for f in ("E", "nu", "rho", "yield_stress", "friction_angle", "viscosity")}
+    return model.replace(
+        materials=MaterialParams(**mats),
+        dt=check("dt", params.dt, model.dt),
+        gravity=check("gravity", params.gravity, model.gravity),
+        particle_vol=check("particle_vol", params.particle_vol, model.particle_vol),
+        wall_friction=check("wall_friction", params.wall_friction, model.wall_friction),
+    )
 
 
 def wave_speed(kind: Material, E: float, nu: float, rho: float) -> float:
@@ -322,10 +391,10 @@ def _stencil_weights(st: Stencil) -> jax.Array:
     """(n, 3, ..., 3) tensor-product weights w_ip over the 3^d stencil.
 
     Computed from the particle-major fx (n, d), not from ``st.weights``
-    (3, n, d), whose layout cost XLA:CPU transposes in this product and its
-    cotangent (3D 64^3 / 64k, same process: forward -8 %, forward+backward
-    -5 %), and materialised (computed once): its consumers, the P2G values and
-    the G2P sums, otherwise recompute the products for each of their elements.
+    (3, n, d), whose layout costs XLA:CPU transposes in this product and its
+    cotangent, and materialised (computed once): its consumers, the P2G values
+    and the G2P sums, otherwise recompute the products for each of their
+    elements.
     """
     fx = st.fx
     d = fx.shape[-1]
@@ -357,9 +426,9 @@ def _window_dnums(d: int):
 
 
 def _per_particle_params(model: Model):
-    mu, lam = lame(model.params)
+    mu, lam = lame(model.materials)
     m = model.particle_material
-    p = model.params
+    p = model.materials
     return dict(
         mu=mu[m],
         lam=lam[m],
@@ -768,8 +837,13 @@ def node_position(model: Model, dtype=None) -> jax.Array:
     return node_index(model).astype(dtype) * model.dx + jnp.asarray(model.origin, dtype)
 
 
-def grid_momentum_to_velocity(model: Model, grid: jax.Array):
+def grid_momentum_to_velocity(model: Model, grid: jax.Array, mean_mass: Optional[jax.Array] = None):
     """v_i = p_i / m_i + dt g on nodes with mass; zero on empty nodes.
+
+    A node is empty below ``EMPTY_NODE_MASS_RATIO`` (or
+    ``model.empty_mass_ratio``) times the mean particle mass ``mean_mass``
+    (default: that of the model's particles; inside
+    :func:`map_particle_shards` pass ``mean_particle_mass(model, shards)``).
 
     Returns (v (n_nodes, d) [m/s], m (n_nodes,) [kg]).
     """
@@ -778,7 +852,7 @@ def grid_momentum_to_velocity(model: Model, grid: jax.Array):
     ratio = model.empty_mass_ratio
     if ratio is None:
         ratio = EMPTY_NODE_MASS_RATIO[32 if jnp.finfo(grid.dtype).bits <= 32 else 64]
-    thresh = ratio * jnp.mean(particle_mass(model))
+    thresh = ratio * (jnp.mean(particle_mass(model)) if mean_mass is None else mean_mass)
     active = mass > thresh
     inv = jnp.where(active, 1.0 / jnp.where(active, mass, 1.0), 0.0)
     v = grid[:, :d] * inv[:, None]
@@ -792,8 +866,7 @@ def apply_walls(model: Model, v: jax.Array) -> jax.Array:
     Each face acts on its slab of ``model.bound`` node layers only: the slab
     is sliced out, updated and written back in place (a dynamic-update-slice),
     faces in the order x-, x+, y-, y+ (z-, z+), so edges and corners see every
-    face they touch.  Measured on the 2D 128^2 grid: ~30 us against ~140 us for
-    one masked pass over the whole grid (per-axis iotas and selects).
+    face they touch (much cheaper than one masked pass over the whole grid).
     """
     d = model.dim
     shape = tuple(model.n_grid)
@@ -821,19 +894,19 @@ def apply_walls(model: Model, v: jax.Array) -> jax.Array:
     return vs.reshape(v.shape)
 
 
-def grid_velocity(model: Model, grid: jax.Array) -> jax.Array:
-    """Grid operation (eq. 2): momentum -> velocity, gravity, walls."""
-    v, _ = grid_momentum_to_velocity(model, grid)
+def grid_velocity(model: Model, grid: jax.Array, mean_mass: Optional[jax.Array] = None) -> jax.Array:
+    """Grid operation (eq. 2): momentum -> velocity, gravity, walls (grid: (n_nodes, d + 1))."""
+    v, _ = grid_momentum_to_velocity(model, grid, mean_mass)
     return apply_walls(model, v)
 
 
 def g2p_velocity(model: Model, st: Stencil, grid_v: jax.Array):
     """Interpolate grid velocities: returns (v_p (n, d), C_p (n, d, d)).
 
-    3^d row gathers accumulated in one fused loop (measured ~8 % faster on
-    CPU here than one windowed gather of the 3^d x d block per particle).
-    The VJP is written by hand (``_window_g2p``): one window scatter-add for
-    the grid cotangent instead of the 3^d row scatters autodiff would emit.
+    3^d row gathers accumulated in one fused loop (faster on CPU than one
+    windowed gather of the 3^d x d block per particle).  The VJP is written
+    by hand (``_window_g2p``): one window scatter-add for the grid cotangent
+    instead of the 3^d row scatters autodiff would emit.
     """
     return _window_g2p(tuple(model.n_grid), float(model.dx), grid_v, _stencil_weights(st), st.fx, st.base)
 
@@ -877,7 +950,7 @@ def _window_g2p_bwd(n_grid, dx, res, cts):
     A = _materialize(s * Cbar)
     q = _materialize(vbar - _esum(A * fx[:, None, :], axis=-1))
     d = len(n_grid)
-    if d == 3:  # a 4-float row scatter measured ~1.8x faster than a 3-float one on XLA:CPU
+    if d == 3:  # padded to 4 floats per row: XLA:CPU scatters those much faster than 3
         q4 = jnp.concatenate([q, jnp.zeros_like(q[:, :1])], axis=-1)
         A4 = jnp.concatenate([A, jnp.zeros_like(A[:, :1])], axis=1)
         gbar = _scatter_window(n_grid, _expand(q4, A4, W), base)[:, :d]
@@ -898,7 +971,10 @@ def g2p(model: Model, state: State, st: Stencil, grid_v: jax.Array, F_new: jax.A
 
 
 def action_impulse(model: Model, state: State, action: Optional[jax.Array]):
-    """Per-particle impulse [N s] from a per-group force action (n_groups, d) [N]."""
+    """Per-particle impulse [N s] from a per-group force action (n_groups, d) [N].
+
+    None when there is no action (or the model has no control groups).
+    """
     if action is None or model.n_groups == 0:
         return None
     action = jnp.asarray(action, state.x.dtype)
@@ -909,32 +985,144 @@ def action_impulse(model: Model, state: State, action: Optional[jax.Array]):
     return f * model.dt
 
 
-def step(model: Model, state: State, action: Optional[jax.Array] = None) -> State:
+def external_impulse(model: Model, state: State, action: Optional[jax.Array] = None,
+                     f_ext: Optional[jax.Array] = None):
+    """Impulse (n, d) [N s] of the group action and the per-particle f_ext over dt.
+
+    Args:
+      action: optional (n_groups, d) force [N] on every particle of each group.
+      f_ext: optional (n, d) external force [N] per particle (n: the particles
+        of ``state``, i.e. of one shard inside :func:`map_particle_shards`).
+    Returns:
+      (action force + f_ext) dt, or None when both are absent.
+    """
+    impulse = action_impulse(model, state, action)
+    if f_ext is None:
+        return impulse
+    f_ext = jnp.asarray(f_ext, state.x.dtype)
+    if f_ext.shape != state.x.shape:
+        raise ValueError(f"f_ext: expected shape {state.x.shape} (n_particles, dim), got {f_ext.shape}")
+    j = f_ext * model.dt
+    return j if impulse is None else impulse + j
+
+
+def check_controls(model: Model, action: Optional[jax.Array] = None, f_ext: Optional[jax.Array] = None) -> None:
+    """Raise ValueError if ``action`` is not (n_groups, d) or ``f_ext`` not (n_particles, d)."""
+    if action is not None and model.n_groups > 0 and jnp.shape(action) != (model.n_groups, model.dim):
+        raise ValueError(f"action: expected shape {(model.n_groups, model.dim)}, got {jnp.shape(action)}")
+    if f_ext is not None and jnp.shape(f_ext) != (model.n_particles, model.dim):
+        raise ValueError(f"f_ext: expected shape {(model.n_particles, model.dim)} (n_particles, dim), "
+                         f"got {jnp.shape(f_ext)}")
+
+
+def step(model: Model, state: State, action: Optional[jax.Array] = None,
+         f_ext: Optional[jax.Array] = None) -> State:
     """Advance the MPM state by one substep ``model.dt``.
 
     Args:
       model: static grid and parameters.
       state: particle state.
       action: optional (n_groups, d) force [N] on every particle of each
-        control group (added as the impulse f dt in P2G).
+        control group.
+      f_ext: optional (n_particles, d) external force [N] on each particle.
+        Both are added as the impulse f dt in P2G.
+    Returns:
+      the new State.
 
     With ``model.particle_shards`` = k > 1 the particle stages run on n/k
-    particles per local device (``shard_map``) and the k grids are summed;
-    the result equals k = 1 up to the order of that sum.
+    particles per local device (:func:`map_particle_shards`) and the k grids
+    are summed; the result equals k = 1 up to the order of that sum.
     """
-    if model.particle_shards > 1:
-        return _sharded_step(model, state, action)
-    return _particle_step(model, state, action)
+    check_controls(model, action, f_ext)
+    out, _ = map_particle_shards(model, _step_local, state, action, f_ext, particle_args=(1,))
+    return out
 
 
-def _particle_step(model: Model, state: State, action, axis_name: Optional[str] = None) -> State:
+def _step_local(model: Model, state: State, action, f_ext, *, shards: "ParticleShards"):
     st = stencil(model, state.x)
     F_new, tau = constitutive(model, state.F, state.C)
-    grid = p2g(model, state, st, tau, action_impulse(model, state, action))
-    if axis_name is not None:
-        grid = jax.lax.psum(grid, axis_name)
-    grid_v = grid_velocity(model, grid)
-    return g2p(model, state, st, grid_v, F_new)
+    grid = shards.psum(p2g(model, state, st, tau, external_impulse(model, state, action, f_ext)))
+    grid_v = grid_velocity(model, grid, mean_mass=mean_particle_mass(model, shards))
+    return g2p(model, state, st, grid_v, F_new), None
+
+
+@dataclasses.dataclass(frozen=True)
+class ParticleShards:
+    """How the particles are split, as seen by a function run by :func:`map_particle_shards`.
+
+    Attributes:
+      k:         number of shards (1: not sharded, the function sees every particle)
+      axis_name: the shard_map axis (``SHARD_AXIS``), None when k = 1
+    """
+
+    k: int = 1
+    axis_name: Optional[str] = None
+
+    def psum(self, tree):
+        """Sum a pytree over the shards (the identity when k = 1)."""
+        return tree if self.k == 1 else jax.lax.psum(tree, self.axis_name)
+
+
+def mean_particle_mass(model: Model, shards: Optional[ParticleShards] = None) -> jax.Array:
+    """() mean particle mass [kg] over all particles (over every shard inside
+    :func:`map_particle_shards`): the reference of the empty-node threshold."""
+    m = particle_mass(model)
+    if shards is None or shards.k == 1:
+        return jnp.mean(m)
+    return shards.psum(jnp.sum(m)) / (m.shape[0] * shards.k)
+
+
+def map_particle_shards(model: Model, fn, state: State, *args, particle_args: Sequence[int] = ()):
+    """Run a particle-parallel function over ``model.particle_shards`` local devices.
+
+    ``fn(model, state, *args, shards=ParticleShards) -> (particle_out, shared_out)``
+    is written for the particles it is given: with k = ``model.particle_shards``
+    > 1 it runs once per device (``jax.shard_map``) on n/k particles (the
+    per-particle fields of ``model``, the ``state`` and the ``args`` listed in
+    ``particle_args`` are split along their first axis; every other argument is
+    replicated).  Grid quantities it scatters must be summed with
+    ``shards.psum`` before they are used, so that every device holds the same
+    grid; ``shared_out`` must be the same on every device (sum per-shard
+    contributions with ``shards.psum``).  ``particle_out`` (per-particle
+    leaves) is gathered back in particle order.  With k = 1, ``fn`` is simply
+    called with ``shards=ParticleShards()`` (its psum is the identity).
+
+    No collective (psum) may sit inside a branch (``lax.cond``/``switch``)
+    whose index differs between shards.
+
+    Args:
+      model: the MPM model (its ``particle_shards`` decides the split).
+      fn: the per-shard function (static).
+      state: the particle state, split over the shards.
+      *args: further arguments (pytrees; None allowed).
+      particle_args: indices into ``args`` of per-particle arguments
+        (leading axis n_particles), split like the state.
+    Returns:
+      (particle_out, shared_out) as returned by ``fn`` on the whole scene.
+    Raises:
+      ValueError if the particles do not split into k equal shards or k
+      exceeds the local devices.
+    """
+    k = model.particle_shards
+    if k <= 1:
+        return fn(model, state, *args, shards=ParticleShards())
+    from jax.sharding import Mesh, PartitionSpec
+
+    if model.n_particles % k:
+        raise ValueError(f"particle_shards: {model.n_particles} particles do not split into {k} equal shards")
+    mesh = Mesh(np.asarray(_shard_devices(k)), (SHARD_AXIS,))
+    part, rep = PartitionSpec(SHARD_AXIS), PartitionSpec()
+    model_spec = jax.tree_util.tree_map(lambda _: rep, model).replace(
+        particle_material=part, particle_vol=part, particle_group=part)
+    state_spec = jax.tree_util.tree_map(lambda _: part, state)
+    split = set(int(i) for i in particle_args)
+    arg_specs = tuple(jax.tree_util.tree_map(lambda _: part if i in split else rep, a) for i, a in enumerate(args))
+    shards = ParticleShards(k=k, axis_name=SHARD_AXIS)
+    out_shape = jax.eval_shape(lambda m, s, *a: fn(m, s, *a, shards=ParticleShards()), model, state, *args)
+    out_specs = (jax.tree_util.tree_map(lambda _: part, out_shape[0]), jax.tree_util.tree_map(lambda _: rep, out_shape[1]))
+    f = jax.shard_map(lambda m, s, *a: fn(m, s, *a, shards=shards), mesh=mesh,
+                      in_specs=(model_spec, state_spec) + arg_specs, out_specs=out_specs, check_vma=False)
+    return f(model, state, *args)
 
 
 def _shard_devices(k: int):
@@ -944,32 +1132,16 @@ def _shard_devices(k: int):
     return devices[:k]
 
 
-def _sharded_step(model: Model, state: State, action) -> State:
-    """``step`` with the particles split over ``model.particle_shards`` devices."""
-    from jax.sharding import Mesh, PartitionSpec
-
-    k = model.particle_shards
-    if model.n_particles % k:
-        raise ValueError(f"particle_shards: {model.n_particles} particles do not split into {k} equal shards")
-    mesh = Mesh(np.asarray(_shard_devices(k)), (SHARD_AXIS,))
-    part, rep = PartitionSpec(SHARD_AXIS), PartitionSpec()
-    model_spec = jax.tree_util.tree_map(lambda _: rep, model).replace(
-        particle_material=part, particle_vol=part, particle_group=part)
-    state_spec = jax.tree_util.tree_map(lambda _: part, state)
-    local = partial(_particle_step, axis_name=SHARD_AXIS)
-    if action is None:
-        f = jax.shard_map(lambda m, s: local(m, s, None), mesh=mesh, in_specs=(model_spec, state_spec),
-                          out_specs=state_spec, check_vma=False)
-        return f(model, state)
-    f = jax.shard_map(local, mesh=mesh, in_specs=(model_spec, state_spec, rep), out_specs=state_spec,
-                      check_vma=False)
-    return f(model, state, jnp.asarray(action, state.x.dtype))
-
-
 def default_particle_shards(n_particles: int) -> int:
-    """Shards ``make_model`` picks by default: the local CPU devices (see
-    ``softmac_jax._xla_flags``), if n splits evenly into shards of at least
-    ``SHARD_MIN_PARTICLES``; 1 on a GPU or a single device."""
+    """Shards ``make_model`` picks by default.
+
+    The number of local CPU devices, reduced until n splits evenly into shards
+    of at least ``SHARD_MIN_PARTICLES``; 1 on a GPU or with a single device.
+    How many CPU devices JAX has is decided before JAX starts: by
+    ``softmac_jax.configure_cpu()`` (which asks for ``min(cores, 2)``), by
+    ``jax.config.update("jax_num_cpu_devices", n)``, or by XLA's
+    ``--xla_force_host_platform_device_count``; JAX's default is one.
+    """
     devices = jax.local_devices()
     k = len(devices)
     if k < 2 or devices[0].platform != "cpu":
@@ -983,32 +1155,47 @@ def rollout(
     model: Model,
     state: State,
     actions: Optional[jax.Array] = None,
+    f_ext: Optional[jax.Array] = None,
     n_steps: Optional[int] = None,
     *,
     checkpoint: Policy = "none",
     observe=None,
 ):
-    """Run ``n_steps`` substeps with ``lax.scan``.
+    """Run substeps of :func:`step` with ``softmac_jax.scan.checkpointed_scan``.
 
     Args:
-      actions: optional (T, n_groups, d) per-substep actions (then
-        ``n_steps`` defaults to T).
+      actions: optional (T, n_groups, d) per-substep group forces [N].
+      f_ext: optional (T, n_particles, d) per-substep particle forces [N].
+      n_steps: number of substeps; defaults to T of ``actions`` / ``f_ext``
+        (required when both are None; must equal T otherwise).
       checkpoint: gradient-checkpoint policy: "none", "step", an int K
         (every K substeps) or "sqrt" (nested sqrt(T)); see ``scan.py``.
       observe: optional ``f(state) -> pytree`` recorded after every substep.
     Returns:
-      (final state, stacked observations or None).
+      (final state, observations stacked with a leading (n_steps,) axis, or
+      None when ``observe`` is None).
     """
-    if actions is not None:
-        n_steps = actions.shape[0] if n_steps is None else n_steps
-    if n_steps is None:
-        raise ValueError("rollout: give n_steps or actions")
+    n_steps = _rollout_length(n_steps, actions=actions, f_ext=f_ext)
 
-    def body(s, a):
-        s = step(model, s, a)
+    def body(s, xs):
+        a, f = xs
+        s = step(model, s, a, f)
         return s, (observe(s) if observe is not None else None)
 
-    return checkpointed_scan(body, state, actions, n_steps, checkpoint)
+    return checkpointed_scan(body, state, (actions, f_ext), n_steps, checkpoint)
+
+
+def _rollout_length(n_steps: Optional[int], **xs) -> int:
+    """n_steps, or the common leading length of the given per-step inputs."""
+    lengths = {k: int(jnp.shape(v)[0]) for k, v in xs.items() if v is not None}
+    if n_steps is None:
+        if not lengths:
+            raise ValueError("rollout: give n_steps or per-step inputs (" + ", ".join(xs) + ")")
+        n_steps = next(iter(lengths.values()))
+    for k, t in lengths.items():
+        if t != n_steps:
+            raise ValueError(f"{k}: leading axis {t} does not match n_steps={n_steps}")
+    return int(n_steps)
 
 
 # ---------------------------------------------------------------------------
@@ -1311,7 +1498,7 @@ def make_model(
         dt=arr(dt),
         gravity=arr(gravity),
         wall_friction=arr(wall_friction),
-        params=MaterialParams(**{k: arr(v) for k, v in cols.items()}),
+        materials=MaterialParams(**{k: arr(v) for k, v in cols.items()}),
         particle_material=jnp.asarray(mat, jnp.int32),
         particle_vol=arr(vol),
         particle_group=jnp.asarray(grp, jnp.int32),
@@ -1332,7 +1519,3 @@ def init_state(model: Model, x, v=None) -> State:
     eye = jnp.broadcast_to(jnp.eye(d, dtype=dtype), (n, d, d))
     return State(x=x, v=v, F=eye, C=jnp.zeros((n, d, d), dtype))
 
-
-def apply_params(model: Model, params: MaterialParams) -> Model:
-    """Return the model with new (differentiable) material parameters."""
-    return model.replace(params=params)

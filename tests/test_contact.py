@@ -60,9 +60,9 @@ def _scene_loss(theta, v_base, dv0, half, wx, wv, ww, model, x, cfg):
     cs = sdf.ColliderState.create(theta[0:2], theta[2:3], theta[3:5], theta[5:6])
     s = mpm.init_state(model, x, v_base + theta[6] * dv0)
     for _ in range(N_GRAD_STEPS):
-        s, w, _ = contact.step(model, s, (col,), (cs,), cfg)
+        s, w = contact.step(model, s, (col,), (cs,), cfg)
         cs = sdf.advance(cs, model.dt)
-    return jnp.sum(s.x * wx) + jnp.sum(s.v * wv) + jnp.sum(w * ww)
+    return jnp.sum(s.x * wx) + jnp.sum(s.v * wv) + jnp.sum(jnp.stack(w) * ww)
 
 
 # One compilation per contact model: value and gradient of _scene_loss for a
@@ -150,7 +150,7 @@ def test_gradient_finite_across_contact_making_and_breaking(grad_case):
 
 # One contact substep, compiled once per (colliders, config statics) and shared
 # by the momentum-balance and band-buffer tests.
-_step = jax.jit(contact.step)
+_step = jax.jit(contact.step_with_info)
 
 
 @functools.lru_cache(maxsize=None)
@@ -174,6 +174,7 @@ def test_reaction_balances_particle_momentum(kind, n_col):
     cols, css = cols[:n_col], css[:n_col]
     cfg = contact.ContactConfig.create(kind, stiffness=5e4)
     s1, w, _ = _step(model, s, cols, css, cfg)
+    w = jnp.stack(w)
     assert w.shape == (n_col, 3)
     dp = mpm.momentum(model, s1) - mpm.momentum(model, s)
     impulse = jnp.sum(w[:, :2], 0) * model.dt
@@ -189,6 +190,7 @@ def test_forecast_wrench_shares_split_between_colliders():
     """Each collider gets a non-zero share; the shares add up (checked above)."""
     model, s, cols, css = _momentum_scene()
     _, w, _ = _step(model, s, cols, css, contact.ContactConfig.create("forecast"))
+    w = jnp.stack(w)
     assert float(jnp.linalg.norm(w[0, :2])) > 0 and float(jnp.linalg.norm(w[1, :2])) > 0
 
 
@@ -217,7 +219,7 @@ def test_band_buffer_tiers_equal_all_particle_forecast(monkeypatch, capacity):
     s_a, w_a, _ = _step(model, s, cols[:1], css[:1],
                         contact.ContactConfig.create("forecast", band_capacity=0.0, diagnostics=True))
     cfg = contact.ContactConfig.create("forecast", band_capacity=capacity)
-    s_b, w_b, _ = jax.jit(lambda st: contact.step(model, st, cols[:1], css[:1], cfg))(s)
+    s_b, w_b, _ = jax.jit(lambda st: contact.step_with_info(model, st, cols[:1], css[:1], cfg))(s)
     np.testing.assert_allclose(np.asarray(s_b.v), np.asarray(s_a.v), rtol=0, atol=1e-13)
     np.testing.assert_allclose(np.asarray(w_b), np.asarray(w_a), rtol=1e-12, atol=1e-9)
 
@@ -244,10 +246,10 @@ def test_no_colliders_compiles_plain_mpm_step(kind):
     s = mpm.init_state(model, jnp.asarray(x))
     cfg = contact.ContactConfig.create(kind)
     a = jax.make_jaxpr(lambda st: contact.step(model, st, (), (), cfg))(s)
-    b = jax.make_jaxpr(lambda st: (mpm.step(model, st), jnp.zeros((0, 3), st.x.dtype), {}))(s)
+    b = jax.make_jaxpr(lambda st: (mpm.step(model, st), ()))(s)
     assert str(a) == str(b)
-    _, w, aux = jax.eval_shape(lambda st: contact.step(model, st, (), (), cfg), s)
-    assert w.shape == (0, 3) and aux == {}
+    _, w, aux = jax.eval_shape(lambda st: contact.step_with_info(model, st, (), (), cfg), s)
+    assert w == () and aux == {}
 
 
 # ---------------------------------------------------------------------------
@@ -287,7 +289,7 @@ def test_float32_in_float32_out():
     for kind in MODELS:
         cfg = contact.ContactConfig.create(kind)
         # output dtypes are fixed at trace time: tracing (eval_shape) gives exactly those of a run
-        s1, w, _ = jax.eval_shape(lambda st: contact.step(model, st, (col,), (cs,), cfg), s)
+        s1, (w,) = jax.eval_shape(lambda st: contact.step(model, st, (col,), (cs,), cfg), s)
         assert s1.x.dtype == jnp.float32 and s1.v.dtype == jnp.float32 and w.dtype == jnp.float32
 
 
@@ -298,7 +300,7 @@ def test_float32_in_float32_out():
 
 def _run_substeps(model, state, col, cs, cfg, n, observe):
     def sub(s, _):
-        s, _, _ = contact.step(model, s, (col,), (cs,), cfg)
+        s, _ = contact.step(model, s, (col,), (cs,), cfg)
         return s, observe(s)
 
     return jax.jit(lambda s: jax.lax.scan(sub, s, None, length=n))(state)
@@ -328,7 +330,7 @@ def test_reduced_table2_forecast_keeps_the_liquid_in():
 
         def sub(cc, _):
             s, cs = cc
-            s, _, _ = contact.step(model, s, (col,), (cs,), cfg)
+            s, _ = contact.step(model, s, (col,), (cs,), cfg)
             return (s, sdf.advance(cs, model.dt)), None
 
         (s, cs), _ = jax.lax.scan(sub, (s, cs), None, length=substeps)

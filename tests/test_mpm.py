@@ -120,6 +120,11 @@ def _with(state, F=None):
     return state if F is None else state.replace(F=F)
 
 
+def _with_materials(model, materials):
+    """The model with new material parameters (the rest of its Params unchanged)."""
+    return mpm.apply_params(model, mpm.get_params(model).replace(materials=materials))
+
+
 # --- compiled functions shared by all tests ---------------------------------
 
 
@@ -155,7 +160,7 @@ def _masked_rollout(model, state, actions, n_active):
 
 
 def _loss32(params, v0, actions, model, x0, F0, w, n_active):
-    model = mpm.apply_params(model, params)
+    model = _with_materials(model, params)
     state = _with(mpm.init_state(model, x0, v0), F0)
     final, com = _masked_rollout(model, state, actions, n_active)
     return _loss(final, w), (final, com)
@@ -173,7 +178,7 @@ def _run_f32(model, x0, v0, n_active, F0=None, actions=None, seed=0):
     actions = jnp.zeros((T32, N_KINDS, 2), f32) if actions is None else jnp.asarray(actions, f32)
     F0 = jnp.broadcast_to(jnp.eye(2, dtype=f32), (N2, 2, 2)) if F0 is None else jnp.asarray(F0, f32)
     w = _loss_weights(N2, 2, seed, np.float32)
-    return _run32(model.params, jnp.asarray(v0, f32), actions, model, jnp.asarray(x0, f32), F0, w, jnp.int32(n_active))
+    return _run32(model.materials, jnp.asarray(v0, f32), actions, model, jnp.asarray(x0, f32), F0, w, jnp.int32(n_active))
 
 
 def _finite(tree):
@@ -394,10 +399,10 @@ def grad_scene():
     acts = jnp.asarray(rng.normal(size=(N_FD, N_KINDS, 2)))  # force per particle [N] ~ 25 % of its weight (4.2 N)
     w = _loss_weights(N2, 2, 12)
     x0 = jnp.asarray(X_LOW)
-    g_params, g_v0, g_acts = _grad2(model.params, v0, acts, model, x0, w)
+    g_params, g_v0, g_acts = _grad2(mpm.get_params(model), v0, acts, model, x0, w)
 
     def loss(params=None, v=None, a=None):
-        mdl = mpm.apply_params(model, model.params if params is None else params)
+        mdl = mpm.apply_params(model, mpm.get_params(model) if params is None else params)
         s = mpm.init_state(mdl, x0, v0 if v is None else v)
         return float(_loss(_fwd2(mdl, s, acts if a is None else a), w))
 
@@ -431,13 +436,14 @@ def test_gradient_vs_fd(grad_scene, kind):
     da = jnp.zeros_like(acts).at[:, k].set(jnp.asarray(rng.normal(size=(N_FD, 2))))
     _assert_grad(float(jnp.sum(g_acts * da)), _central(lambda h: loss(a=acts + h * da), FD_H), f"{kind.name} action")
     for name in ("E",) + ((PARAM_OF[kind],) if kind in PARAM_OF else ()):
-        val = float(getattr(model.params, name)[k])
+        val = float(getattr(model.materials, name)[k])
         unit = jnp.zeros(N_KINDS).at[k].set(val)  # relative perturbation of the slot
 
         def f(h, name=name, unit=unit):
-            return loss(params=model.params.replace(**{name: getattr(model.params, name) + h * unit}))
+            mats = model.materials.replace(**{name: getattr(model.materials, name) + h * unit})
+            return loss(params=mpm.get_params(model).replace(materials=mats))
 
-        _assert_grad(float(getattr(g_params, name)[k] * val), _central(f, FD_H), f"{kind.name} {name}")
+        _assert_grad(float(getattr(g_params.materials, name)[k] * val), _central(f, FD_H), f"{kind.name} {name}")
 
 
 # ===========================================================================
@@ -585,7 +591,7 @@ def _ck_scene(E=3e3):
 
 def _ck_loss(params, v0, acts, model, x0, policy):
     TRACES["count"] += 1
-    model = mpm.apply_params(model, params)
+    model = _with_materials(model, params)
     s = mpm.rollout(model, mpm.init_state(model, x0, v0), acts, checkpoint=policy)[0]
     return jnp.sum(s.x**2) + jnp.sum(s.v * s.v) + jnp.sum(s.F)
 
@@ -596,13 +602,13 @@ _ck_grad = jax.jit(jax.grad(_ck_loss, argnums=(0, 1, 2)), static_argnames="polic
 @pytest.fixture(scope="module")
 def ck_reference():
     model, x, v, acts = _ck_scene()
-    return (model, x, v, acts), _ck_grad(model.params, v, acts, model, x, policy="none")
+    return (model, x, v, acts), _ck_grad(model.materials, v, acts, model, x, policy="none")
 
 
 @pytest.mark.parametrize("policy", ["step", 3, "sqrt"])
 def test_checkpoint_policies_agree(ck_reference, policy):
     (model, x, v, acts), ref = ck_reference
-    got = _ck_grad(model.params, v, acts, model, x, policy=policy)
+    got = _ck_grad(model.materials, v, acts, model, x, policy=policy)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
         scale = float(jnp.max(jnp.abs(b)))
         assert float(jnp.max(jnp.abs(a - b))) <= CHECKPOINT_RTOL * max(scale, 1e-30), policy
@@ -612,13 +618,13 @@ def test_second_call_does_not_recompile(ck_reference):
     """New values of every dynamic leaf (params, velocities, actions, dt, a
     model rebuilt by make_model) reuse the compiled gradient."""
     (model, x, v, acts), _ = ck_reference
-    _ck_grad(model.params, v, acts, model, x, policy="none")  # compiled by the fixture
+    _ck_grad(model.materials, v, acts, model, x, policy="none")  # compiled by the fixture
     before, cache_before = TRACES["count"], _ck_grad._cache_size()
     model2, x2, v2, acts2 = _ck_scene(E=4e3)
     model2 = model2.replace(dt=model2.dt * 0.5)
     with jax.log_compiles(True):
-        g = _ck_grad(model2.params, 2 * v2, -acts2, model2, x2, policy="none")
-        g = _ck_grad(model.params.replace(E=model.params.E * 1.1), v, acts, model, x + 1e-3, policy="none")
+        g = _ck_grad(model2.materials, 2 * v2, -acts2, model2, x2, policy="none")
+        g = _ck_grad(model.materials.replace(E=model.materials.E * 1.1), v, acts, model, x + 1e-3, policy="none")
     assert _finite(g)
     assert TRACES["count"] == before
     assert _ck_grad._cache_size() == cache_before

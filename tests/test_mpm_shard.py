@@ -76,13 +76,13 @@ def test_sharded_rollout_equals_unsharded():
 def test_sharded_gradients_equal_unsharded():
     """Gradients w.r.t. material parameters, initial velocities and actions,
     through a nested-sqrt checkpointed rollout."""
-    ga = _grad(MODEL1.params, STATE.v, ACTIONS, MODEL1, "sqrt")
-    gb = _grad(MODEL2.params, STATE.v, ACTIONS, MODEL2, "sqrt")
+    ga = _grad(mpm.get_params(MODEL1), STATE.v, ACTIONS, MODEL1, "sqrt")
+    gb = _grad(mpm.get_params(MODEL2), STATE.v, ACTIONS, MODEL2, "sqrt")
     for name, a, b in zip(("params", "v0", "actions"), ga, gb):
         for la, lb in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
             scale = max(float(jnp.max(jnp.abs(la))), 1e-300)
             np.testing.assert_allclose(lb, la, rtol=0, atol=GRAD_RTOL * scale, err_msg=name)
-    for g in (ga[0].E, ga[1], ga[2]):  # the compared gradients are not trivially zero
+    for g in (ga[0].materials.E, ga[1], ga[2]):  # the compared gradients are not trivially zero
         assert float(jnp.max(jnp.abs(g))) > 1e-9
 
 
