@@ -3,10 +3,11 @@
 For each model (Panda first; the task models glass, gripper, door too unless
 ``--quick``), in float32 on this CPU:
 
-* forward: µs per step of a jitted ``lax.scan`` rollout (``art.rollout``),
-  best of ``repeat`` runs, and its compile time;
+* forward: µs per step of a jitted rollout (``art.rollout``, no
+  observations), best of ``repeat`` runs, and its compile time;
 * gradient: ms per ``jax.grad`` of a loss on a 100-step rollout w.r.t. the
-  controls, wrenches and the initial state, and its compile time;
+  actions, the external loads ``f_ext`` and the initial state, and its
+  compile time;
 * MuJoCo C on the same MJCF in the same run: µs per ``mj_step`` in a Python
   loop and through ``mujoco.rollout`` (the C rollout, no Python per step);
 * MJX only if ``mujoco.mjx`` is importable (it is not installed here; we do
@@ -18,8 +19,9 @@ process's CPU time: on the shared, overloaded 2-core machine the CPU time is
 the better estimate of a quiet machine's wall time (the MuJoCo columns, taken
 in the same run, show how loaded the machine was).
 
-Run from the repo root: ``python benchmarks/articulated.py [--quick]``.
-Writes ``benchmarks/results/articulated.json`` and prints a table.
+Run from the repo root: ``python benchmarks/articulated.py [--quick | --smoke]``.
+Writes ``benchmarks/results/articulated.json`` and prints a table
+(``--smoke``: a few steps of the Panda to check the script runs; prints only).
 """
 
 from __future__ import annotations
@@ -67,27 +69,27 @@ def _timeit_cpu(fn, repeat):
     return wall, cpu
 
 
-def _loss(model, ctrl, wrench, q0, qd0):
+def _loss(model, actions, f_ext, q0, qd0):
     state = art.ArticulatedState(q=q0, qd=qd0)
-    _, traj = art.rollout(model, state, ctrl, wrench)
+    _, traj = art.rollout(model, state, actions, f_ext, observe=lambda s: s)
     return jnp.mean(traj.q**2) + 0.1 * jnp.mean(traj.qd**2)
 
 
 def bench_jax(name, roll_steps, grad_steps, repeat):
     model = mjcf.load_model(name, dtype=jnp.float32)
     state = art.init_state(model)
-    ctrl = _controls(model, roll_steps)
-    wrench = np.zeros((roll_steps, model.n_body, 6), np.float32)
+    actions = _controls(model, roll_steps)
+    f_ext = np.zeros((roll_steps, model.n_body, 6), np.float32)
     roll = jax.jit(lambda m, s, u, w: art.rollout(m, s, u, w)[0])
     t0 = time.perf_counter()
-    roll_c = roll.lower(model, state, ctrl, wrench).compile()
+    roll_c = roll.lower(model, state, actions, f_ext).compile()
     fwd_compile = time.perf_counter() - t0
-    fwd, fwd_cpu = _timeit_cpu(lambda: roll_c(model, state, ctrl, wrench).q.block_until_ready(), repeat)
-    out = roll_c(model, state, ctrl, wrench)
+    fwd, fwd_cpu = _timeit_cpu(lambda: roll_c(model, state, actions, f_ext).q.block_until_ready(), repeat)
+    out = roll_c(model, state, actions, f_ext)
     assert bool(jnp.all(jnp.isfinite(out.q))), f"{name}: non-finite rollout"
 
     grad = jax.jit(jax.grad(_loss, argnums=(1, 2, 3, 4)))
-    g_args = (model, ctrl[:grad_steps], wrench[:grad_steps], state.q, state.qd)
+    g_args = (model, actions[:grad_steps], f_ext[:grad_steps], state.q, state.qd)
     t0, c0 = time.perf_counter(), time.process_time()
     grad_c = grad.lower(*g_args).compile()
     grad_compile, grad_compile_cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -113,7 +115,7 @@ def bench_mujoco(name, steps, repeat):
     import mujoco
     from mujoco import rollout as mj_rollout
 
-    m = mjcf.compile_mjmodel(Path(mjcf.__file__).resolve().parent.parent / "models" / f"{name}.xml")
+    m = mjcf.compile_mjmodel(mjcf.model_path(name))
     d = mujoco.MjData(m)
     model = mjcf.from_mjmodel(m)
     ctrl = _controls(model, steps).astype(np.float64)
@@ -137,9 +139,12 @@ def bench_mujoco(name, steps, repeat):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="Panda only, fewer repeats")
+    ap.add_argument("--smoke", action="store_true", help="Panda, a few steps, one repeat; writes nothing")
     args = ap.parse_args()
-    names = ["panda"] if args.quick else ["panda", "glass", "gripper", "door"]
+    names = ["panda"] if args.quick or args.smoke else ["panda", "glass", "gripper", "door"]
     roll_steps, grad_steps, repeat = (200, 100, 3) if args.quick else (2000, 100, 7)
+    if args.smoke:
+        roll_steps, grad_steps, repeat = 10, 5, 1
     have_mjx = importlib.util.find_spec("mujoco.mjx") is not None
     rows = []
     for name in names:
@@ -169,7 +174,8 @@ def main():
         mjx="not installed (not timed)" if not have_mjx else "installed but not timed by this script",
         note="Timings on a shared 2-core machine; see loadavg per row.",
     )
-    write_json("articulated", payload)
+    if not args.smoke:
+        write_json("articulated", payload)
     cols = ["model", "n_v", "us_per_step", "cpu_us_per_step", "fwd_compile_s", "grad_ms", "cpu_grad_ms",
             "grad_compile_s", "cpu_grad_compile_s", "mj_step_loop_us", "mj_rollout_us", "loadavg"]
     print_table(rows, cols)
