@@ -14,6 +14,7 @@ topology and dtype compiles once for the whole module.
 from __future__ import annotations
 
 import functools
+import re
 from pathlib import Path
 
 import numpy as np
@@ -576,3 +577,61 @@ def test_bad_inputs():
     )
     with pytest.raises(ValueError, match="tendon"):
         mjcf.load_mjcf(tendon)
+
+
+# ----------------------------------------------------------------------------
+# The engine contract (issue 12): rollout, step_with_info, modules
+# ----------------------------------------------------------------------------
+
+
+def test_rollout_contract():
+    """observe=None records nothing; n_steps without inputs; a checkpoint policy
+    (K = 3 over 7 steps: segments and a remainder) gives the same final state and
+    gradient as none (the policies themselves: tests of scan in test_mpm);
+    inconsistent lengths are rejected."""
+    model = mjcf.load_model("gripper", dtype=jnp.float64, limits=False)
+    state = art.init_state(model, qd=[0.1, -0.2])
+    actions = np.tile([0.5, -0.3], (7, 1))
+
+    def final_q(a, policy):
+        final, obs = art.rollout(model, state, a, None, checkpoint=policy)
+        assert obs is None
+        return jnp.sum(final.q)
+
+    vg = jax.jit(jax.value_and_grad(final_q), static_argnums=1, **FAST)
+    ref = vg(actions, "none")
+    for policy in (3,):
+        val, grad = vg(actions, policy)
+        np.testing.assert_allclose(val, ref[0], rtol=1e-14)
+        np.testing.assert_allclose(grad, ref[1], rtol=1e-12)
+    final, traj = jax.jit(functools.partial(art.rollout, n_steps=4, observe=_states), **FAST)(model, state)
+    assert traj.q.shape == (4, model.n_q)
+    np.testing.assert_array_equal(traj.q[-1], final.q)
+    with pytest.raises(ValueError, match="n_steps"):
+        art.rollout(model, state)
+    with pytest.raises(ValueError, match="f_ext"):
+        art.rollout(model, state, actions, np.zeros((6, model.n_body, 6)))
+    both = jax.jit(lambda mo, s, a: (art.step_with_info(mo, s, a), art.step(mo, s, a)), **FAST)
+    (nxt, info), plain = both(model, state, actions[0])
+    np.testing.assert_array_equal(nxt.q, plain.q)
+    assert info.qacc.shape == (model.n_v,)
+
+
+def test_no_import_cycle_and_public_names_only():
+    """articulated imports neither the builder nor mjcf (anywhere in the file); mjcf
+    and the builder use no private name of articulated."""
+    import ast
+
+    imported = set()
+    for node in ast.walk(ast.parse(Path(art.__file__).read_text())):
+        if isinstance(node, ast.ImportFrom):
+            imported.add(node.module)
+            imported.update(f"{node.module}.{a.name}" for a in node.names)
+        elif isinstance(node, ast.Import):
+            imported.update(a.name for a in node.names)
+    assert not {n for n in imported if "articulated_build" in n or "mjcf" in n}, imported
+    for mod in (mjcf, ab):
+        text = Path(mod.__file__).read_text()
+        assert "art._" not in text and "from softmac_jax.articulated import _" not in text, mod.__name__
+    for name in ("_JOINT_NAMES", "_NQ", "_NV", "_np_quat_to_mat"):
+        assert not re.search(rf"\b{name}\b", Path(ab.__file__).read_text() + Path(mjcf.__file__).read_text()), name

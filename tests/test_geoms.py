@@ -442,3 +442,51 @@ def test_y_up_and_default_dtype():
     assert float(kin.xpos[panda.body_index("hand")][1]) > 0.5  # the arm stands up along +y
     for name in mjcf.MODEL_NAMES:
         assert float(mjcf.load_model(name, geoms="none").params.gravity[1]) < 0, name
+
+
+def _geom_loss(params, model, q, qd, reactions, w):
+    """A scalar of everything the coupling reads and writes: collider poses and
+    velocities, and the f_ext the reactions become."""
+    model = art.apply_params(model, params)
+    state = art.ArticulatedState(q=q, qd=qd)
+    links = art.link_states(model, state)
+    cs = art.geom_states(model, links)
+    f_ext = art.geom_wrenches_to_f_ext(model, links, tuple(reactions))
+    feats = jnp.stack([jnp.concatenate([c.position, c.orientation, c.velocity, c.angular_velocity]) for c in cs])
+    return jnp.sum(w[0] * feats) + jnp.sum(w[1] * f_ext)
+
+
+_geom_loss_and_grad = jax.jit(jax.value_and_grad(_geom_loss, argnums=(0, 2, 3, 4)))
+
+
+def test_geom_gradients_vs_finite_differences(mesh_cache):
+    """Gradients w.r.t. geom poses and link parameters, q, q̇ and the reactions
+    (random tree with every geom type), against central differences."""
+    m = _mj(random_geom_tree_xml(0))
+    model = mjcf.from_mjmodel(m, limits=False, mesh_sdf_kw=mesh_cache)
+    rng = np.random.default_rng(9)
+    q, qd = _random_sample(m, rng)[:2]
+    reactions = rng.normal(size=(model.n_geom, 6))
+    w = (rng.normal(size=(model.n_geom, 13)), rng.normal(size=(model.n_body, 6)))
+    params = art.get_params(model)
+    _, grads = _geom_loss_and_grad(params, model, q, qd, reactions, w)
+    eps = 1e-6
+
+    def loss(p, q_, qd_, r_):
+        return float(_geom_loss_and_grad(p, model, q_, qd_, r_, w)[0])
+
+    def check(ad, fd):
+        assert abs(ad - fd) <= 1e-6 * max(1.0, abs(fd)), (ad, fd)
+
+    for field in ("geom_pos", "geom_quat", "body_pos", "body_ipos"):
+        v = rng.normal(size=np.shape(getattr(params, field)))
+        shift = lambda s, f=field: params.replace(**{f: getattr(params, f) + s * v})  # noqa: E731
+        fd = (loss(shift(eps), q, qd, reactions) - loss(shift(-eps), q, qd, reactions)) / (2 * eps)
+        check(float(np.sum(np.asarray(getattr(grads[0], field)) * v)), fd)
+    for k, (x, g) in enumerate(((q, grads[1]), (qd, grads[2]), (reactions, grads[3]))):
+        v = rng.normal(size=np.shape(x))
+        args_p = [q, qd, reactions]
+        args_m = [q, qd, reactions]
+        args_p[k], args_m[k] = x + eps * v, x - eps * v
+        fd = (loss(params, *args_p) - loss(params, *args_m)) / (2 * eps)
+        check(float(np.sum(np.asarray(g) * v)), fd)
