@@ -1,6 +1,6 @@
 """Pytree containers shared by every physics module.
 
-The rule (see ../shared/STYLE.md §2.3):
+The rule:
 
 * **static** (``static_field``): counts, grid resolution, topology/index tables (as
   tuples), solver iteration counts, feature flags, enums. Hashable; changing one
