@@ -312,9 +312,15 @@ def closest_point_triangle(p, a, b, c):
     w0, w1, w2 = (jnp.where(degen, e, w) for e, w in ((e0, w0), (e1, w1), (e2, w2)))
     region = jnp.where(degen, e_end, region).astype(jnp.int32)
 
-    w = jnp.stack([w0, w1, w2], -1)
-    q = w0[..., None] * a + w1[..., None] * b + w2[..., None] * c
-    return q, w, region
+    # Materialise the weights and the region once (a division, which XLA:CPU does not
+    # duplicate into its consumers): recomputed copies of the comparisons above could
+    # otherwise take different branches at ties (FMA contraction), and q would not be
+    # the point the weights describe.
+    packed = jnp.stack([w0, w1, w2, region.astype(w0.dtype)], -1)
+    packed = packed / jnp.where(jnp.isnan(packed), 0.0, 1.0).astype(packed.dtype)
+    w = packed[..., :3]
+    q = w[..., 0:1] * a + w[..., 1:2] * b + w[..., 2:3] * c
+    return q, w, packed[..., 3].astype(jnp.int32)
 
 
 def point_triangle_distance(p, a, b, c):
@@ -687,7 +693,7 @@ def _build_bins(model, cloth_x):
     centre = origin + (cells.astype(X.dtype) + 0.5) * h
     t = _soa(tri)[:, :, None]
     d2 = _dist2([centre[..., i] for i in range(3)], t[0:3], t[3:6], t[6:9])
-    ok = jnp.all(cells <= hi[:, None, :], -1) & (d2 <= (r + 0.5 * np.sqrt(3.0) * h) ** 2)
+    ok = jnp.all(cells <= hi[:, None, :], -1) & (d2 <= (r + 0.5 * float(np.sqrt(3.0)) * h) ** 2)
     w = jnp.mod(cells, jnp.asarray(d, jnp.int32))
     n_cells, F = model.n_cells, model.n_faces
     key = jnp.where(ok, (w[..., 0] * d[1] + w[..., 1]) * d[2] + w[..., 2], n_cells).reshape(-1)
