@@ -888,12 +888,12 @@ def query_faces(model: TraceModel, cloth_x, cloth_v, x, face, z) -> ClothQuery:
     """
     face = jax.lax.stop_gradient(face)
     valid = face >= 0
-    t = _face_vertices(model, cloth_x)[jnp.maximum(face, 0)]
+    vid = _faces(model)[jnp.maximum(face, 0)]  # (m, 3)
+    t = cloth_x[vid]
     q, w, _ = closest_point_triangle(x, t[:, 0], t[:, 1], t[:, 2])
     sgn = (1 - 2 * jax.lax.stop_gradient(z).astype(x.dtype))[:, None]
     fallback = _face_normals(t)  # only where the particle is exactly on the cloth
     nrm = sgn * safe_normalize(x - q, fallback=fallback)
-    vid = _faces(model)[jnp.maximum(face, 0)]
     vel = sum_last(jnp.swapaxes(w[..., None] * cloth_v[vid], -1, -2))
     r = jnp.asarray(model.search_radius, x.dtype)
     vmask = valid[:, None]

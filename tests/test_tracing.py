@@ -443,6 +443,27 @@ def test_z_never_flips_alongside_the_surface(dome):
     np.testing.assert_array_equal(_n_flips(zs[:, nc:]), 0)
 
 
+def test_a_jump_beyond_the_neighbourhood_is_flagged_not_traced(dome):
+    tm, paths = dome["tm"], dome["paths"]
+    X = jnp.asarray(dome["mesh"].vertices)
+    x0 = jnp.asarray(paths[0])
+    st = INIT(tm, X, x0)
+    f0 = int(st.face[0])
+    # particle 0 jumps across the dome, to 1 mm below a face far from its old one
+    far = int(np.argmax(np.linalg.norm(dome["mesh"].vertices[tm.faces.array].mean(1)
+                                       - np.asarray(x0[0]), axis=1)))
+    assert far not in tm.nbr.array[f0]
+    t = dome["mesh"].vertices[tm.faces.array[far]]
+    nf = np.cross(t[1] - t[0], t[2] - t[0])
+    x1 = x0.at[0].set(jnp.asarray(t.mean(0) - 1e-3 * nf / np.linalg.norm(nf)))
+    x1 = x1.at[1].set(jnp.array([9.0, 9.0, 9.0]))  # particle 1 leaves reach: no flag
+    st1 = UPDATE_MPM(tm, st, X, x0, x1)
+    assert tracing.flags(st1) == tracing.TraceFlag.TRACE_LOST
+    assert int(st1.face[0]) == far and int(st1.z[0]) == 0  # z kept
+    assert int(st1.face[1]) == -1 and int(st1.z[1]) == 0
+    np.testing.assert_array_equal(np.asarray(st1.face)[2:], np.asarray(st.face)[2:])
+
+
 def test_z_flips_once_when_the_cloth_moves_past_particles():
     m = mesh.grid(8, 8, (0.7, 0.7), "xz")
     rng = np.random.default_rng(5)
@@ -533,6 +554,19 @@ def test_neighbourhoods_are_geometric_and_oriented():
     mob = mesh.mobius(12, 3)
     with pytest.raises(ValueError, match="not orientable"):
         tracing.neighbourhoods(mob.vertices, mob.faces, 10.0)
+
+
+def test_bad_arguments_are_rejected():
+    m = mesh.grid(4, 4, (0.3, 0.3), "xz")
+    with pytest.raises(ValueError, match="search_radius"):
+        tracing.build(m, 10, search_radius=0.0)
+    with pytest.raises(ValueError, match="n_particles"):
+        tracing.build(m, 0, search_radius=0.1)
+    with pytest.raises(ValueError, match="faces"):
+        tracing.build(mesh.ClothMesh(m.vertices, m.faces[:, :2]), 10, search_radius=0.1)
+    tm = tracing.build(m, 10, search_radius=0.1)
+    with pytest.raises(ValueError, match="expected 10 particles"):
+        tracing.init(tm, jnp.asarray(m.vertices), jnp.zeros((11, 3)))
 
 
 # ============================================================ collider queries
