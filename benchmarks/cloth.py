@@ -64,6 +64,16 @@ def scene(name, dtype, solver):
     return mdl, jnp.asarray(acts, dtype), jnp.zeros((T, 217, 3), dtype)
 
 
+def rollout_info(mdl, s0, acts, f):
+    """(final, (T, n, 3) positions, SolveInfo per step): a scan of step_with_info."""
+    def body(s, inp):
+        s, info = cloth.step_with_info(mdl, s, *inp)
+        return s, (s.x, info)
+
+    final, (xs, info) = jax.lax.scan(body, s0, (acts, f))
+    return final, xs, info
+
+
 def bench_rollout(name, solver, repeat):
     mdl, acts, f = scene(name, jnp.float32, solver)
     s0 = cloth.init_state(mdl)
@@ -72,7 +82,7 @@ def bench_rollout(name, solver, repeat):
     jax.block_until_ready(roll(s0, acts, f))
     compile_s = time.perf_counter() - t0
     sec = timeit(lambda: jax.block_until_ready(roll(s0, acts, f)), repeat=repeat)
-    _, _, info = roll(s0, acts, f)
+    _, _, info = jax.jit(lambda s, a, f: rollout_info(mdl, s, a, f))(s0, acts, f)
     return dict(step_ms=1e3 * sec / acts.shape[0], compile_s=compile_s,
                 newton_mean=float(info.n_newton.mean()), cg_mean=float(info.n_cg.mean()),
                 residual_max=float(info.residual.max()),
@@ -86,7 +96,7 @@ def bench_grad(name, adjoint, repeat):
     w = jnp.asarray(np.random.default_rng(0).standard_normal((mdl.n_vertices, 3)), jnp.float32)
 
     def loss(acts, f):
-        fin = cloth.rollout(mdl, s0, acts, f, checkpoint=True)[0]
+        fin = cloth.rollout(mdl, s0, acts, f, checkpoint="step")[0]
         return jnp.sum(w * fin.x)
 
     g = jax.jit(jax.grad(loss, argnums=(0, 1)))
@@ -102,10 +112,10 @@ def bench_grad(name, adjoint, repeat):
 def bench_accuracy(name, budgets, n_samples, repeat):
     """One-step error of fixed (n_newton, n_cg) budgets vs a float64 tight solve."""
     ref_mdl, acts, f = scene(name, jnp.float64, TIGHT)
-    _, xs, _ = jax.jit(lambda s: cloth.rollout(ref_mdl, s, acts, f))(cloth.init_state(ref_mdl))
+    _, xs, _ = jax.jit(lambda s: rollout_info(ref_mdl, s, acts, f))(cloth.init_state(ref_mdl))
     vs = jnp.concatenate([jnp.zeros_like(xs[:1]), jnp.diff(xs, axis=0)]) / ref_mdl.dt
     idx = np.linspace(10, acts.shape[0] - 2, n_samples).astype(int)
-    states = [cloth.ClothState(x=xs[i], v=vs[i]) for i in idx]
+    states = [cloth.init_state(ref_mdl, x=xs[i], v=vs[i]) for i in idx]
     one = jax.jit(lambda s, a, fe: cloth.step(ref_mdl, s, a, fe).x)
     refs = [one(s, acts[i + 1], f[i + 1]) for s, i in zip(states, idx)]
     rows = []
@@ -119,7 +129,7 @@ def bench_accuracy(name, budgets, n_samples, repeat):
         step = jax.jit(lambda s, a, fe: cloth.step_with_info(mdl, s, a, fe))
         errs, res = [], []
         for s, i, xr in zip(states, idx, refs):
-            s32 = cloth.ClothState(x=s.x.astype(jnp.float32), v=s.v.astype(jnp.float32))
+            s32 = cloth.init_state(mdl, x=s.x.astype(jnp.float32), v=s.v.astype(jnp.float32))
             out, info = step(s32, acts32[i + 1], f32[i + 1])
             errs.append(float(jnp.abs(out.x.astype(jnp.float64) - xr).max()))
             res.append(float(info.residual))

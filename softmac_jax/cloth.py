@@ -1,49 +1,74 @@
-"""Implicit, differentiable triangle-mesh cloth (the cloth side of SoftMAC's coupling).
+"""Implicit, differentiable triangle-mesh cloth.
 
-The paper's cloth engine (DiffClothAI, ``../shared/paper/softmac_paper.md`` §V-A) is not
-public; this module is written from the physics.
+Written from the physics (the cloth engine SoftMAC couples to is not public).
+
+Contract (the same for every engine of the package)::
+
+    state = cloth.step(model, state, action=None, f_ext=None)
+    state, info = cloth.step_with_info(model, state, action, f_ext)
+    final, observations = cloth.rollout(model, state, actions, f_ext, n_steps,
+                                        checkpoint="none", observe=None)
+    params = cloth.get_params(model); model = cloth.apply_params(model, params)
+
+* ``action``: (n_attach, 3) target positions [m] at t + dt of the attachment vertices
+  (``model.attach``, one row per entry; repeated vertices average their rows).  None
+  when the model has no attachments.
+* ``f_ext``: (n_vertices, 3) external force on each vertex over the step [N] (e.g. the
+  MPM contact reaction averaged over the MPM substeps), or None.
+* ``state.x`` / ``state.v``: (n_vertices, 3) positions [m] / velocities [m/s];
+  ``model.faces``: (n_faces, 3) int vertex indices.
 
 Model (per step of length ``h = dt``):
 
 * **Membrane**: co-rotational (as-rigid-as-possible) triangle strain,
   ``E_m = k_stretch/2 · Σ_f A_f ||F_f − R_f||²_F = k_stretch/2 · Σ_f A_f Σ_i (σ_i − 1)²``
   with ``F_f`` the 3×2 deformation gradient in the triangle's rest frame, ``R_f`` its
-  polar rotation and ``σ_i`` its singular values.  It is evaluated in closed form,
-  ``Σ(σ_i − 1)² = tr C − 2 sqrt(tr C + 2 sqrt(det C)) + 2`` with ``C = FᵀF``, so no SVD
-  appears.  Chosen over StVK because it does not soften and collapse under compression,
-  over springs because it is a continuum model independent of the triangulation's edge
-  directions, and because it is the strain that projective-dynamics cloth (the
-  family DiffCloth belongs to) uses, so ``k_stretch`` keeps the meaning of a membrane
-  stiffness [N/m]: uniaxial traction = ``k_stretch · (stretch − 1)`` (zero Poisson ratio).
+  polar rotation and ``σ_i`` its singular values, evaluated in closed form,
+  ``Σ(σ_i − 1)² = tr C − 2 sqrt(tr C + 2 sqrt(det C)) + 2`` with ``C = FᵀF`` (no SVD).
+  A continuum model that does not soften under compression; ``k_stretch`` is a
+  membrane stiffness [N/m]: uniaxial traction = ``k_stretch · (stretch − 1)``
+  (zero Poisson ratio).
 * **Bending**: discrete shells (Grinspun et al., SCA 2003),
   ``E_b = k_bend/2 · Σ_e 3|ē|²/(Ā_1 + Ā_2) · (θ_e − θ̄_e)²`` over interior edges, with
   the signed dihedral angle ``θ_e`` of the hinge (x0, x1, x2, x3) taken between
   triangles (x0, x1, x2) and (x1, x0, x3), which are consistently oriented whatever the
-  stored winding (non-orientable meshes such as a Möbius strip work).  ``k_bend`` [J].
+  stored winding (non-orientable meshes such as a Möbius strip work); ``θ̄_e`` is the
+  rest shape's angle.  ``k_bend`` [J].
 * **Mass** lumped from the area density: ``m_i = ρ · Σ_{f ∋ i} A_f / 3`` [kg].
 * **Damping**: mass-proportional, force ``−c m_i v_i`` with ``c = damping`` [1/s],
   treated implicitly.
-* **Gravity** ``g`` [m/s²], **external forces** ``f_ext`` [N] per vertex (MPM contact),
-  and an optional **ground** half-space ``n · x ≥ ground_height`` enforced by the penalty
-  ``κ/2 Σ m_i max(0, ground_height − n · x_i)²`` (``κ = ground_stiffness`` [1/s²]).
-* **Attachment** vertices follow the targets given as the action (position control,
-  the taco task's actions, facts §4.1); **fixed** vertices keep their position.
-  There is **no self-collision** and no cloth–cloth contact.
+* **Gravity** ``g`` [m/s²], **external forces** ``f_ext`` [N] per vertex, and an optional
+  **ground** half-space ``n · x ≥ ground_height`` enforced by the penalty
+  ``κ/2 Σ m_i max(0, ground_height − n · x_i)²`` (``κ = ground_stiffness`` [1/s²]; a
+  vertex resting on it sinks ``|g·n|/κ``).
+* **Attachment** vertices follow the action (position control); **fixed** vertices
+  keep their position.  There is no self-collision and no cloth–cloth contact.
 
 Time integration is backward Euler written as a minimisation (Martin et al. 2011,
-"variational implicit Euler"): ``x_{n+1} = argmin_x g(x)`` with
+"variational implicit Euler"): ``x_{n+1} = argmin_x g(x)`` with the incremental
+potential
 
     g(x) = Σ m/(2h²)|x − x_n − h v_n|² + Σ c m/(2h)|x − x_n|² + E(x) − Σ (f_ext + m g)·x
 
 over the free vertices, then ``v_{n+1} = (x_{n+1} − x_n)/h``.  The minimisation is a
-Newton method with at most ``n_newton`` iterations, each solving ``H dx = −∇g`` with at
-most ``n_cg`` Jacobi-preconditioned conjugate-gradient iterations.  ``H`` is assembled
-once per Newton iteration from per-element blocks (exact 9×9 membrane blocks; the
-12×12 bending blocks exact or, by default in the forward solve, their Gauss–Newton
-term ``k_b w ∇θ∇θᵀ``, see :class:`SolverConfig`) into 3×3 vertex-pair blocks, so a CG
-product is one gather and one fused multiply-add loop.
-The residual ``∇g`` is always exact, so the approximation changes how fast Newton
-converges, not what it converges to.  Both loops are bounded.
+damped Newton method with at most ``n_newton`` iterations:
+
+* each iteration solves ``H dx = −∇g`` with at most ``n_cg`` Jacobi-preconditioned
+  conjugate-gradient iterations, ``H`` assembled from per-element blocks into 3×3
+  vertex-pair blocks (a CG product is one gather and one fused multiply-add loop);
+* the membrane blocks are projected to positive semi-definite (their eigenvalues, known
+  in closed form, clamped at 0) and the bending blocks use their Gauss–Newton term
+  ``k_b w ∇θ∇θᵀ`` (PSD), so ``H`` is positive definite and the CG step is a descent
+  direction even where the cloth is compressed and buckles (g is then not convex);
+* a bounded backtracking line search halves the step until g decreases (an Armijo
+  test; where the change of g is at round-off level, as near convergence in float32,
+  the decrease is judged from the directional derivatives at both ends instead).
+
+The residual ``∇g`` is always exact, so these choices change how fast Newton converges,
+not what it converges to.  Every loop is bounded.  A solve that ends above the
+tolerance is reported: :class:`SolveInfo` per step, and in the state itself
+(``ClothState.n_unconverged`` counts such steps along a rollout; host-side drivers call
+:func:`check_converged`).
 
 Gradients (``SolverConfig.adjoint``):
 
@@ -52,12 +77,10 @@ Gradients (``SolverConfig.adjoint``):
   at the returned x (symmetric, so the transposed system is the same) and one VJP of the
   residual w.r.t. the inputs.  Exact for the exact minimiser, i.e. as exact as the
   forward and adjoint solves are converged.
-* ``"unrolled"``: reverse-mode through the fixed-count Newton/CG scans: exact for what is
-  computed, whatever the convergence, at a higher cost.
+* ``"unrolled"``: reverse-mode through the fixed-count Newton/CG/line-search scans: exact
+  for what is computed, whatever the convergence, at a higher cost.
 
-Interface used by the coupling (``contact``) issues: ``state.x`` / ``state.v`` are
-``(n_vertices, 3)`` positions [m] and velocities [m/s]; ``f_ext`` is ``(n_vertices, 3)``
-[N]; ``model.faces`` is an ``(n_faces, 3)`` int array.
+Measurements behind the defaults and the design history are in ``docs/cloth.md``.
 """
 
 from __future__ import annotations
@@ -72,6 +95,7 @@ import numpy as np
 
 from softmac_jax import mesh as mesh_lib
 from softmac_jax.math import safe_div, safe_norm
+from softmac_jax.scan import Policy, checkpointed_scan
 from softmac_jax.types import pytree_dataclass, static_field
 
 
@@ -85,7 +109,7 @@ class SolverConfig:
       tol:      Newton stops when the RMS of the mass-scaled residual ``|∇g_i| / m_i``
                 is below ``tol`` [m/s²] (a force imbalance per unit mass; a position
                 error of about ``dt² · tol`` per step).  The default suits float32,
-                whose round-off floor on the stiff towel is ~0.1–0.2 m/s²; use ~1e-8
+                whose round-off floor on the towel is 0.1–0.2 m/s²; use ~1e-8
                 in float64 when converged solves are needed (gradient checks).
       cg_rtol:  CG stops when its residual falls below ``cg_rtol`` times its right-hand
                 side (inexact Newton forcing term) [-].
@@ -94,12 +118,24 @@ class SolverConfig:
       adjoint_rtol: relative residual at which the adjoint CG stops [-] (the default
                 suits float32; the float64 gradient checks use 1e-12).
       gauss_newton_bending: the forward Newton iterations use only the Gauss–Newton
-                term k_b w ∇θ∇θᵀ of the bending Hessian (PSD, rank one per hinge:
-                cheaper to build and to apply; on the towel and tortilla benchmarks
-                it costs at most ~0.15 extra Newton iterations per step and saves
-                ~60 % of the step time).  The residual, hence the converged solution,
-                and the implicit adjoint (exact Hessian) are unaffected; the
+                term k_b w ∇θ∇θᵀ of the bending Hessian (PSD, rank one per hinge,
+                cheaper to build and to apply).  With False the exact bending blocks
+                are used, and they are not projected: H may then be indefinite where
+                the cloth is strongly bent.  The residual, hence the converged
+                solution, and the implicit adjoint (exact Hessian) are unaffected; the
                 unrolled adjoint differentiates the iterations as computed.
+      project_psd: how the forward Newton system is kept positive definite where
+                compression makes the exact membrane blocks indefinite (the cloth
+                buckles): "auto" solves with the exact blocks and, when CG meets
+                negative curvature, re-solves with every membrane block projected to
+                PSD (its negative eigenvalues, known in closed form, clamped at 0);
+                "always" projects in every iteration (robust, but only linearly
+                convergent where g is not convex); "never" keeps the exact blocks
+                (CG then stops at negative curvature).
+      n_line_search: maximum step halvings of the backtracking line search per
+                Newton iteration (0: always take the full Newton step).  When no
+                halving decreases g the iterate is kept and the solve stops,
+                reported as not converged.
     """
 
     n_newton: int = 4
@@ -110,6 +146,8 @@ class SolverConfig:
     n_cg_adjoint: int = 100
     adjoint_rtol: float = 1e-4
     gauss_newton_bending: bool = True
+    project_psd: str = "auto"
+    n_line_search: int = 8
 
 
 @pytree_dataclass
@@ -191,10 +229,18 @@ class ClothState:
     Attributes:
       x: (n_vertices, 3) vertex positions [m].
       v: (n_vertices, 3) vertex velocities [m/s].
+      residual: () RMS of |∇g_i| / m_i of the implicit solve that produced this state
+        [m/s²] (0 for an initial state).  Not differentiated (stop_gradient).
+      n_unconverged: () number of steps so far whose solve ended above
+        ``SolverConfig.tol`` (a float, not an int, so that ``jax.grad`` and ``jax.vjp``
+        over a ClothState need no ``allow_int``; 0 for an initial state).  A rollout
+        carries it to its final state: check it with :func:`check_converged`.
     """
 
     x: jax.Array
     v: jax.Array
+    residual: jax.Array
+    n_unconverged: jax.Array
 
 
 class SolveInfo(NamedTuple):
@@ -204,13 +250,104 @@ class SolveInfo(NamedTuple):
       residual:  () RMS of |∇g_i| / m_i over free vertices at the returned x [m/s²].
       n_newton:  () Newton iterations used (int32).
       n_cg:      () CG iterations used over all Newton iterations (int32).
+      n_backtrack: () line-search step halvings over all Newton iterations (int32).
+      potential_change: () g(returned x) − g(initial guess) [J]; <= 0 up to round-off
+        (the line search only accepts steps that decrease g).
       converged: () whether residual <= tol (bool).
     """
 
     residual: jax.Array
     n_newton: jax.Array
     n_cg: jax.Array
+    n_backtrack: jax.Array
+    potential_change: jax.Array
     converged: jax.Array
+
+
+class ClothNotConvergedError(RuntimeError):
+    """Raised by :func:`check_converged` when some implicit solve did not converge."""
+
+
+def check_converged(state: ClothState, *, warn: bool = False) -> None:
+    """Host-side check that every implicit solve behind ``state`` converged.
+
+    Call it on the state a rollout (or a driver loop of :func:`step`) returns, outside
+    ``jit``.  Works on batched (vmapped) states too: every entry is checked.
+
+    Args:
+      state: ClothState (concrete arrays).
+      warn: issue a ``RuntimeWarning`` instead of raising.
+
+    Raises:
+      ClothNotConvergedError: ``state.n_unconverged > 0`` or the state is not finite
+        (unless ``warn``).
+    """
+    n_bad = float(np.sum(np.asarray(state.n_unconverged)))
+    finite = bool(np.isfinite(np.asarray(state.x)).all() & np.isfinite(np.asarray(state.v)).all())
+    if n_bad == 0 and finite:
+        return
+    msg = (f"cloth: {int(n_bad)} implicit solve(s) ended above the solver tolerance "
+           f"(last residual {float(np.max(np.asarray(state.residual))):.3g} m/s²)"
+           + ("" if finite else "; the state is not finite")
+           + ": raise SolverConfig.n_newton / n_cg, reduce dt, or loosen tol")
+    if warn:
+        import warnings
+
+        warnings.warn(msg, RuntimeWarning, stacklevel=2)
+        return
+    raise ClothNotConvergedError(msg)
+
+
+@pytree_dataclass
+class ClothParams:
+    """The differentiable physical parameters of a :class:`ClothModel`.
+
+    Attributes:
+      k_stretch:        () membrane stiffness [N/m].
+      k_bend:           () bending stiffness [J].
+      density:          () area density [kg/m²].
+      damping:          () mass-proportional damping rate [1/s].
+      gravity:          (3,) gravitational acceleration [m/s²].
+      dt:               () time step [s].
+      ground_height:    () ground plane offset along ``ground_normal`` [m].
+      ground_stiffness: () ground penalty κ per unit mass [1/s²].
+    """
+
+    k_stretch: jax.Array
+    k_bend: jax.Array
+    density: jax.Array
+    damping: jax.Array
+    gravity: jax.Array
+    dt: jax.Array
+    ground_height: jax.Array
+    ground_stiffness: jax.Array
+
+
+_PARAM_FIELDS = tuple(f.name for f in dataclasses.fields(ClothParams))
+
+
+def get_params(model: ClothModel) -> ClothParams:
+    """The differentiable parameter pytree of ``model`` (for optax / jax.grad)."""
+    return ClothParams(**{name: getattr(model, name) for name in _PARAM_FIELDS})
+
+
+def apply_params(model: ClothModel, params: ClothParams) -> ClothModel:
+    """``model`` with its physical parameters replaced by ``params``.
+
+    Raises:
+      ValueError: ``params`` is not a ClothParams, or a field's shape differs from the
+        model's (the message names the field).
+    """
+    if not isinstance(params, ClothParams):
+        raise ValueError(f"params: expected a ClothParams, got {type(params).__name__}")
+    new = {}
+    for name in _PARAM_FIELDS:
+        old, val = getattr(model, name), getattr(params, name)
+        if jnp.shape(val) != jnp.shape(old):
+            raise ValueError(f"params.{name}: expected shape {jnp.shape(old)}, "
+                             f"got {jnp.shape(val)}")
+        new[name] = jnp.asarray(val, old.dtype)
+    return model.replace(**new)
 
 
 # ------------------------------------------------------------------------ building
@@ -290,6 +427,11 @@ def make_model(
         raise ValueError(f"solver.adjoint: 'implicit' or 'unrolled', got {solver.adjoint!r}")
     if solver.n_newton < 1 or solver.n_cg < 1:
         raise ValueError("solver: n_newton and n_cg must be >= 1")
+    if solver.project_psd not in ("auto", "always", "never"):
+        raise ValueError(f"solver.project_psd: 'auto', 'always' or 'never', "
+                         f"got {solver.project_psd!r}")
+    if solver.n_line_search < 0:
+        raise ValueError(f"solver.n_line_search: must be >= 0, got {solver.n_line_search}")
     gn = np.asarray(ground_normal, np.float64)
     if gn.shape != (3,) or not np.linalg.norm(gn) > 0:
         raise ValueError(f"ground_normal: expected a non-zero (3,) vector, got {ground_normal!r}")
@@ -313,7 +455,8 @@ def make_model(
 
 
 def init_state(model: ClothModel, x=None, v=None) -> ClothState:
-    """Initial state: rest positions (or ``x``) and zero (or ``v``) velocities.
+    """Initial state: rest positions (or ``x``) and zero (or ``v``) velocities, with
+    ``residual = n_unconverged = 0``.
 
     Raises:
       ValueError: wrong shape or non-finite values.
@@ -325,7 +468,8 @@ def init_state(model: ClothModel, x=None, v=None) -> ClothState:
             raise ValueError(f"{name}: expected shape ({model.n_vertices}, 3), got {a.shape}")
         if not isinstance(a, jax.core.Tracer) and not bool(jnp.isfinite(a).all()):
             raise ValueError(f"{name}: non-finite values")
-    return ClothState(x=x, v=v)
+    zero = jnp.zeros((), x.dtype)
+    return ClothState(x=x, v=v, residual=zero, n_unconverged=zero)
 
 
 # ------------------------------------------------------------------------ energies
@@ -355,17 +499,24 @@ def _safe_sqrt(s):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
 
 
-def _membrane_from_edges(d1, d2, dm_inv, area, k):
-    """Σ_f k/2 A_f Σ_i (σ_i − 1)² from the edge vectors d1 = x1 − x0, d2 = x2 − x0
-    (component triples of (n_faces,) arrays)."""
+def _membrane_terms(d1, d2, dm_inv, area, k):
+    """Per-face k/2 A_f Σ_i (σ_i − 1)² and its round-off scale k/2 A_f (tr C + 2 s + 2)
+    (the magnitude of the summands of the closed form) from the edge vectors
+    d1 = x1 − x0, d2 = x2 − x0 (component triples of (n_faces,) arrays)."""
     m00, m01, m10, m11 = dm_inv[:, 0, 0], dm_inv[:, 0, 1], dm_inv[:, 1, 0], dm_inv[:, 1, 1]
     f1 = tuple(u * m00 + w * m10 for u, w in zip(d1, d2))
     f2 = tuple(u * m01 + w * m11 for u, w in zip(d1, d2))
     tr = _dot(f1, f1) + _dot(f2, f2)
     c = _cross(f1, f2)
     sdet = _safe_sqrt(_dot(c, c))  # σ1 σ2
-    psi = tr - 2.0 * jnp.sqrt(tr + 2.0 * sdet) + 2.0
-    return 0.5 * k * jnp.sum(area * psi)
+    s = jnp.sqrt(tr + 2.0 * sdet)
+    ka = 0.5 * k * area
+    return ka * (tr - 2.0 * s + 2.0), ka * (tr + 2.0 * s + 2.0)
+
+
+def _membrane_from_edges(d1, d2, dm_inv, area, k):
+    """Σ_f k/2 A_f Σ_i (σ_i − 1)² from the edge vectors (see :func:`_membrane_terms`)."""
+    return jnp.sum(_membrane_terms(d1, d2, dm_inv, area, k)[0])
 
 
 def _dihedral_from_edges(e, a, b):
@@ -377,10 +528,15 @@ def _dihedral_from_edges(e, a, b):
     return jnp.arctan2(s, _dot(na, nb))
 
 
-def _bending_from_edges(e, a, b, rest_angle, weight, k):
+def _bending_terms(e, a, b, rest_angle, weight, k):
+    """Per-hinge k_b/2 w (θ − θ̄)², θ − θ̄ wrapped to [−π, π]."""
     d = _dihedral_from_edges(e, a, b) - rest_angle
     d = d - 2 * jnp.pi * jnp.round(d / (2 * jnp.pi))
-    return 0.5 * k * jnp.sum(weight * d * d)
+    return 0.5 * k * weight * d * d
+
+
+def _bending_from_edges(e, a, b, rest_angle, weight, k):
+    return jnp.sum(_bending_terms(e, a, b, rest_angle, weight, k))
 
 
 def _take(x, idx):
@@ -559,15 +715,16 @@ def total_energy(model: ClothModel, state: ClothState) -> jax.Array:
 # The Newton and adjoint linear systems use the Hessian of g assembled from per-element
 # blocks: each triangle's 9×9 (closed form) and each hinge's 12×12 block of ∂²E
 # (forward-mode derivatives of the closed-form hinge gradient along its 9 edge
-# coordinates), exact, not a Gauss–Newton or PSD-projected approximation, computed
-# once per Newton iteration.  Blocks are stored structure-of-arrays, elements on the
-# last axis, and every small contraction is written as an unrolled sum: on XLA:CPU a
-# reduction over a short axis costs ~10× more than the same multiply-adds fused into
-# one elementwise loop.  The solver then gathers them once into 3×3 blocks per pair of
+# coordinates), computed once per Newton iteration.  The adjoint uses them exact; the
+# forward Newton iterations use the PSD-projected membrane blocks and the Gauss–Newton
+# bending term (SolverConfig).  Blocks are stored structure-of-arrays, elements on the
+# last axis, and every small contraction is written as an unrolled sum (on XLA:CPU a
+# reduction over a short axis is much slower than the same multiply-adds fused into one
+# elementwise loop).  The solver then gathers them once into 3×3 blocks per pair of
 # vertices sharing an element (:func:`assemble_hessian`), so that a product H d is one
-# gather of d and one fused multiply-add loop (~4× cheaper than element-wise products
-# and a per-vertex gather-sum on the towel).  :func:`hessian_matvec` is the
-# element-wise product (a reference).  The diagonal gives the Jacobi preconditioner.
+# gather of d and one fused multiply-add loop.  :func:`hessian_matvec` is the
+# element-wise product (a reference, and the unrolled adjoint's product).  The
+# diagonal gives the Jacobi preconditioner.
 
 
 class ElementHessian(NamedTuple):
@@ -604,16 +761,25 @@ def _local_jacobian(grad_fn, z):
     return jax.vmap(jvp)(eye)
 
 
-def _membrane_hessian(d1, d2, dm_inv, area, k):
-    """(9, 9, n_faces) closed-form ∂²E_m/∂(x0, x1, x2)² from edge vectors.
+def _membrane_hessian(d1, d2, dm_inv, area, k, project=False):
+    """(9, 9, n_faces) closed-form ∂²E_m/∂(x0, x1, x2)² from edge vectors, exact or
+    (``project``) projected to positive semi-definite.
 
     With f = (f1, f2) the columns of F, c = f1 × f2, d = |c|, s = sqrt(tr C + 2 d),
     q = ∂(d²/2)/∂f = (f2 × c, c × f1), Q = ∂q/∂f and w = f + q/d, the Hessian in f is
     ``k A [(1 − 1/s) I + w wᵀ/s³ + q qᵀ/(d³ s) − Q/(d s)]`` (the 1/d terms are dropped
-    on a collapsed triangle, d <= eps tr C, where c is round-off); it maps to the
-    corners through ∂f_α/∂x_a = G[a, α] I with G = (−1ᵀ Dm⁻¹; Dm⁻¹).  Written with
-    broadcasts over small leading axes (elements last), so that XLA emits a few
-    vectorised loops instead of one per entry."""
+    on a collapsed triangle, d <= eps tr C, where c is round-off).  Its eigensystem is
+    known in closed form: with n = c/d, R = F (FᵀF)^(-1/2) and σ_1, σ_2 the singular
+    values, it is ``k A [I − (2/s) t tᵀ − S⁻¹ ⊗ n nᵀ]`` (S = (FᵀF)^(1/2)): eigenvalue
+    ``1 − 2/(σ1 + σ2)`` on the in-plane twist t = (n × R)/√2, ``1 − 1/σ_i`` on the
+    out-of-plane modes n v_iᵀ (v_i the right singular vectors) and 1 on the three other
+    in-plane modes.  Compression makes the twist and out-of-plane eigenvalues negative;
+    the projection clamps them at 0: ``k A [I − min(1, 2/s) t tᵀ − M ⊗ n nᵀ]`` with
+    ``M = V diag(min(1, 1/σ_i)) Vᵀ`` (on a collapsed triangle ``max(0, 1 − 1/s) I +
+    f fᵀ/s³``).  The f-space Hessian maps to the corners through
+    ∂f_α/∂x_a = G[a, α] I with G = (−1ᵀ Dm⁻¹; Dm⁻¹), a congruence, so PSD is kept.
+    Written with broadcasts over small leading axes (elements last), so that XLA emits
+    a few vectorised loops instead of one per entry."""
     dt = dm_inv.dtype
     e1, e2 = jnp.stack(d1), jnp.stack(d2)  # (3, F)
     f1 = e1 * dm_inv[:, 0, 0] + e2 * dm_inv[:, 1, 0]
@@ -628,17 +794,23 @@ def _membrane_hessian(d1, d2, dm_inv, area, k):
     big = d > jnp.finfo(dt).eps * tr
     inv_d = jnp.where(big, 1.0 / jnp.where(big, d, 1.0), 0.0)
     ka = k * area
-    q = jnp.concatenate([jnp.stack(_cross(f2, c)), jnp.stack(_cross(c, f1))])  # (6, F)
-    w = jnp.concatenate([f1, f2]) + q * inv_d
-    i3 = jnp.asarray(np.eye(3), dt)[:, :, None]
     outer = lambda a, b: a[:, None] * b[None, :]  # noqa: E731
-    q12 = 2.0 * outer(f1, f2) - outer(f2, f1) - f12 * i3  # ∂q1/∂f2
-    dq = jnp.concatenate([
-        jnp.concatenate([f22 * i3 - outer(f2, f2), q12], 1),
-        jnp.concatenate([q12.transpose(1, 0, 2), f11 * i3 - outer(f1, f1)], 1)])
-    hf = (ka * (1.0 - inv_s) * jnp.asarray(np.eye(6), dt)[:, :, None]
-          + ka * inv_s ** 3 * outer(w, w) + ka * inv_d ** 3 * inv_s * outer(q, q)
-          - ka * inv_d * inv_s * dq).reshape(2, 3, 2, 3, -1)  # [α, i, β, j, face]
+    eye6 = jnp.asarray(np.eye(6), dt)[:, :, None]
+    if project:
+        hf = _membrane_hessian_psd(f1, f2, f11, f22, f12, c, d, inv_d, inv_s, big, ka,
+                                   eye6, outer)
+    else:
+        q = jnp.concatenate([jnp.stack(_cross(f2, c)), jnp.stack(_cross(c, f1))])  # (6, F)
+        w = jnp.concatenate([f1, f2]) + q * inv_d
+        i3 = jnp.asarray(np.eye(3), dt)[:, :, None]
+        q12 = 2.0 * outer(f1, f2) - outer(f2, f1) - f12 * i3  # ∂q1/∂f2
+        dq = jnp.concatenate([
+            jnp.concatenate([f22 * i3 - outer(f2, f2), q12], 1),
+            jnp.concatenate([q12.transpose(1, 0, 2), f11 * i3 - outer(f1, f1)], 1)])
+        hf = (ka * (1.0 - inv_s) * eye6
+              + ka * inv_s ** 3 * outer(w, w) + ka * inv_d ** 3 * inv_s * outer(q, q)
+              - ka * inv_d * inv_s * dq)
+    hf = hf.reshape(2, 3, 2, 3, -1)  # [α, i, β, j, face]
     g12 = dm_inv.transpose(1, 2, 0)  # (corner 1..2, α, F)
     g = jnp.concatenate([-(g12[:1] + g12[1:]), g12])  # (3 corners, 2, F)
     # mem[b, j, a, i] = Σ_{α, β} G[a, α] G[b, β] hf[α, i, β, j]
@@ -648,15 +820,58 @@ def _membrane_hessian(d1, d2, dm_inv, area, k):
     return mem.reshape(9, 9, -1)  # [column (b, j), row (a, i), face]
 
 
-def element_hessian(model: ClothModel, x: jax.Array, exact_bending: bool = True
-                    ) -> ElementHessian:
-    """Per-element Hessian of g at x.  The membrane part is exact; the bending part is
-    exact, or with ``exact_bending=False`` its Gauss–Newton term k w ∇θ ∇θᵀ only
-    (positive semi-definite, rank one per hinge, stored as the (12, n_hinges) factor
-    sqrt(k w) ∇θ)."""
+def _psd2(b11, b12, b22):
+    """Entries of the PSD projection (eigenvalues clamped at 0) of symmetric 2×2
+    matrices [[b11, b12], [b12, b22]] (arrays), guarded for reverse mode."""
+    half = 0.5 * (b11 - b22)
+    rad = _safe_sqrt(half * half + b12 * b12)
+    mean = 0.5 * (b11 + b22)
+    lam1, lam2 = mean + rad, mean - rad
+    # mixed signs: lam1 v1 v1ᵀ with v1 v1ᵀ = (B − lam2 I) / (lam1 − lam2)
+    c = lam1 * jnp.where(rad > 0, 0.5 / jnp.where(rad > 0, rad, 1.0), 0.0)
+    mixed = (c * (b11 - lam2), c * b12, c * (b22 - lam2))
+    psd, nsd = lam2 >= 0, lam1 <= 0
+    zero = jnp.zeros_like(b11)
+    return tuple(jnp.where(psd, e, jnp.where(nsd, zero, mx))
+                 for e, mx in zip((b11, b12, b22), mixed))
+
+
+def _membrane_hessian_psd(f1, f2, f11, f22, f12, c, d, inv_d, inv_s, big, ka, eye6,
+                          outer):
+    """(6, 6, n_faces) PSD-projected f-space membrane Hessian (see
+    :func:`_membrane_hessian`): the in-plane twist coefficient 2/s capped at 1, the
+    out-of-plane 2×2 block ``k A (I − S⁻¹)`` with its eigenvalues clamped at 0.  Every
+    division is guarded so that reverse mode through it (the unrolled adjoint) stays
+    finite, e.g. at the rest state where C = I."""
+    n = c * inv_d
+    # R = F S⁻¹ with S⁻¹ = adj(C + d I) / (d s)
+    sinv = ((f22 + d) * inv_d * inv_s, -f12 * inv_d * inv_s, (f11 + d) * inv_d * inv_s)
+    r1 = f1 * sinv[0] + f2 * sinv[1]
+    r2 = f1 * sinv[1] + f2 * sinv[2]
+    t = jnp.concatenate([jnp.stack(_cross(n, r1)), jnp.stack(_cross(n, r2))])  # √2 t
+    coef_t = 0.5 * ka * jnp.minimum(2.0 * inv_s, 1.0)
+    o11, o12, o22 = _psd2(ka * (1.0 - sinv[0]), -ka * sinv[1], ka * (1.0 - sinv[2]))
+    nn = outer(n, n)  # (3, 3, F)
+    inplane = ka * (jnp.asarray(np.eye(3), nn.dtype)[:, :, None] - nn)
+    hf = (jnp.concatenate([jnp.concatenate([inplane + o11 * nn, o12 * nn], 1),
+                           jnp.concatenate([o12 * nn, inplane + o22 * nn], 1)])
+          - coef_t * outer(t, t))
+    f = jnp.concatenate([f1, f2])
+    collapsed = ka * (jnp.maximum(0.0, 1.0 - inv_s) * eye6 + inv_s ** 3 * outer(f, f))
+    return jnp.where(big, hf, collapsed)
+
+
+def element_hessian(model: ClothModel, x: jax.Array, exact_bending: bool = True,
+                    project_psd: bool = False) -> ElementHessian:
+    """Per-element Hessian of g at x.  The membrane part is exact, or with
+    ``project_psd`` projected to positive semi-definite (:func:`_membrane_hessian`);
+    the bending part is exact, or with ``exact_bending=False`` its Gauss–Newton term
+    k w ∇θ ∇θᵀ only (positive semi-definite, rank one per hinge, stored as the
+    (12, n_hinges) factor sqrt(k w) ∇θ)."""
     mdl = model
     (d1, d2), bend = _edges(mdl, x)
-    mem = _membrane_hessian(d1, d2, mdl.tri_dm_inv, mdl.tri_area, mdl.k_stretch)
+    mem = _membrane_hessian(d1, d2, mdl.tri_dm_inv, mdl.tri_area, mdl.k_stretch,
+                            project=project_psd)
     if bend is not None and not exact_bending:
         u = _bending_gradient(*bend, mdl.hinge_angle, mdl.hinge_weight, mdl.k_bend,
                               angle_scale=jnp.sqrt(mdl.k_bend * mdl.hinge_weight))
@@ -853,8 +1068,7 @@ def _element_diagonal(model: ClothModel, hess: ElementHessian) -> jax.Array:
 
 def _jacobi(model: ClothModel, blocks: jax.Array) -> jax.Array:
     """(n_vertices, 3) inverse magnitudes of the Hessian's diagonal, 0 on prescribed
-    rows: the Jacobi preconditioner.  (A 3×3 block-Jacobi preconditioner took more CG
-    iterations on the towel and more Newton iterations on the tortilla.)"""
+    rows: the Jacobi preconditioner."""
     diag = jnp.stack([blocks[c, c, 0] for c in range(3)], -1)
     tiny = jnp.finfo(diag.dtype).tiny
     return _free_mask(model, diag.dtype) / jnp.maximum(jnp.abs(diag), tiny)
@@ -893,19 +1107,46 @@ def _residual(x: jax.Array, p: _Inputs) -> jax.Array:
     return free * _grad_objective(x, p) + (1 - free) * (x - p.x_presc)
 
 
-def _element_hessian_where(pred, model, x, exact_bending):
+def _potential(x: jax.Array, p: _Inputs):
+    """(g(x) − g(x_n) up to a constant [J], round-off scale [J]) of the incremental
+    potential (module docstring), for the line search.  The inertia, damping and load
+    terms are written on the step's displacement u = x − x_n (exact where x and x_n are
+    close), and the scale sums the magnitudes of every summand: a change of g below a
+    few eps times the scale is round-off."""
+    mdl = p.model
+    m = mdl.mass[:, None]
+    h = mdl.dt
+    free = _free_mask(mdl, x.dtype)
+    u = x - p.x_n
+    y = u - h * p.v_n
+    kin = free * (m / (2 * h * h)) * y * y
+    damp = free * (mdl.damping * m / (2 * h)) * u * u
+    lin = -free * (p.f_ext + m * mdl.gravity) * u
+    (d1, d2), bend = _edges(mdl, x)
+    mem, mem_scale = _membrane_terms(d1, d2, mdl.tri_dm_inv, mdl.tri_area, mdl.k_stretch)
+    g = jnp.sum(kin) + jnp.sum(damp) + jnp.sum(lin) + jnp.sum(mem) + ground_energy(mdl, x)
+    scale = (jnp.sum(kin) + jnp.sum(damp) + jnp.sum(jnp.abs(lin)) + jnp.sum(mem_scale)
+             + ground_energy(mdl, x))
+    if bend is not None:
+        eb = jnp.sum(_bending_terms(*bend, mdl.hinge_angle, mdl.hinge_weight, mdl.k_bend))
+        g, scale = g + eb, scale + eb
+    return g, scale
+
+
+def _element_hessian_where(pred, model, x, exact_bending, project_psd=False):
     """:func:`element_hessian` where ``pred``, zeros elsewhere, through a ``lax.cond``.
     Besides skipping work, the cond materialises the element blocks, which XLA:CPU
     would otherwise fuse into the assembly gather and recompute there per gathered
-    entry in scalar code (~20x slower)."""
-    return _cond_or_fill(pred, lambda x: element_hessian(model, x, exact_bending), x, 0)
+    entry in scalar code."""
+    return _cond_or_fill(pred, lambda x: element_hessian(model, x, exact_bending,
+                                                         project_psd), x, 0)
 
 
 def _linear_system(p, hess, assembled=True):
     """(matvec d -> H d on all rows, Jacobi preconditioner r -> P r masked to the free
     rows) from the element Hessians: assembled once here into vertex blocks, or with
     ``assembled=False`` applied element-wise (for the unrolled adjoint: reverse mode
-    through the assembly gather is a large scatter-add, ~4x slower there)."""
+    through the assembly gather is a large scatter-add, slow on XLA:CPU)."""
     if not assembled:
         pinv = _free_mask(p.model, hess.mem.dtype) / _element_diagonal(p.model, hess)
         return lambda d: hessian_matvec(p.model, hess, d), lambda r: pinv * r
@@ -940,7 +1181,8 @@ def _pcg(matvec, b, precond, n_iter, rtol, differentiable):
     approximation of A⁻¹ (zero on prescribed rows); stops on negative curvature
     (keeping the last iterate) or when |r| <= rtol |b|.  b and the range of
     ``precond`` lie in the free rows, hence so does every search direction: ``matvec``
-    need only be right on such vectors.  Returns (y, iterations)."""
+    need only be right on such vectors.  Returns (y, iterations, whether negative
+    curvature was met)."""
     dot = lambda u, w: jnp.dot(u.reshape(-1), w.reshape(-1))  # noqa: E731
     bb = dot(b, b)
     z = precond(b)
@@ -963,40 +1205,113 @@ def _pcg(matvec, b, precond, n_iter, rtol, differentiable):
         return y, r, z + beta * pdir, rz_new, dot(r, r), ~ok, it + 1
 
     out = _loop(cond, body, init, n_iter, differentiable)
-    return out[0], out[6]
+    return out[0], out[6], out[5]
+
+
+# Line-search constants: sufficient-decrease fraction of the Armijo test, and the
+# round-off allowance (in units of eps times the potential's scale) below which a
+# change of g is not trusted and the decrease is judged from directional derivatives.
+_ARMIJO = 1e-4
+_ROUNDOFF = 64.0
+
+
+def _line_search(p, evaluate, x, r, g, scale, dx, differentiable):
+    """Backtracking on g along dx: the first step α in 1, 1/2, ..., 2^-n_line_search
+    with g(x + α dx) − g(x) <= c α ∇g·dx, or, where that change is within round-off
+    (|Δg| <= ROUNDOFF eps scale), with its trapezoid estimate from the directional
+    derivatives α (∇g(x) + ∇g(x + α dx))·dx / 2 <= c α ∇g·dx.  Returns
+    ((x, ∇g, g, scale) at the accepted point, or the input point if none is accepted;
+    accepted (bool); halvings used (int32))."""
+    n_ls = p.model.solver.n_line_search
+    dot = lambda u, w: jnp.sum(u * w)  # noqa: E731
+    eps = jnp.finfo(x.dtype).eps
+    d0 = dot(r, dx)
+    slope = jnp.minimum(d0, 0.0)
+
+    def trial(alpha):
+        xt = x + alpha * dx
+        rt, gt, st = evaluate(xt)
+        dg = gt - g
+        armijo = dg <= _ARMIJO * alpha * slope
+        roundoff = jnp.abs(dg) <= _ROUNDOFF * eps * jnp.maximum(scale, st)
+        trapezoid = 0.5 * alpha * (d0 + dot(rt, dx)) <= _ARMIJO * alpha * slope
+        ok = jnp.isfinite(gt) & (armijo | (roundoff & trapezoid))
+        return (xt, rt, gt, st), ok
+
+    first, ok = trial(jnp.ones((), x.dtype))
+    if n_ls == 0:
+        return first, jnp.array(True), jnp.int32(0)
+
+    def halve(c):
+        _, _, alpha, j = c
+        alpha = 0.5 * alpha
+        pt, ok = trial(alpha)
+        return pt, ok, alpha, j + 1
+
+    init = (first, ok, jnp.ones((), x.dtype), jnp.int32(0))
+    if differentiable:  # fixed count, skipped by a cond once accepted
+        def body(c, _):
+            return jax.lax.cond(c[1], lambda c: c, halve, c), None
+        pt, ok, _, j = jax.lax.scan(body, init, None, length=n_ls)[0]
+    else:
+        pt, ok, _, j = jax.lax.while_loop(lambda c: (~c[1]) & (c[3] < n_ls), halve, init)
+    pt = jax.tree.map(lambda a, b: jnp.where(ok, a, b), pt, (x, r, g, scale))
+    return pt, ok, j
 
 
 def _newton(p: _Inputs, x0: jax.Array, differentiable: bool):
-    """Newton–CG on g.  Iteration k evaluates the residual at x_k (one linearisation of
-    ∇g, whose primal output is the residual) and stops if it is below tol or k equals
-    n_newton; otherwise it takes a CG step.  The reported residual is that of the
+    """Damped Newton–CG on g.  Iteration k holds x_k with its residual (free rows of
+    ∇g) and potential; it stops if the residual is below tol, k equals n_newton or the
+    previous line search failed; otherwise it solves for the Newton step (PSD Newton
+    Hessian) and line-searches along it.  The reported residual is that of the
     returned x."""
     cfg = p.model.solver
     free = _free_mask(p.model, x0.dtype)
 
+    def evaluate(x):
+        g, scale = _potential(x, p)
+        return free * _grad_objective(x, p), g, scale
+
     def cond(c):
-        return ~c[3]
+        return ~c[8]
 
     def body(c):
-        x, k, kcg, _, _ = c
-        r = free * _grad_objective(x, p)
+        x, r, g, scale, k, kcg, kls, stalled, _, _ = c
         res = _accel_rms(r, p)
-        done = (res <= cfg.tol) | (k >= cfg.n_newton)
+        done = (res <= cfg.tol) | (k >= cfg.n_newton) | stalled
 
-        hess = _element_hessian_where(~done, p.model, x, not cfg.gauss_newton_bending)
+        def newton_step(project):
+            hess = _element_hessian_where(~done, p.model, x, not cfg.gauss_newton_bending,
+                                          project)
 
-        def newton_step(hess):
-            hvp, precond = _linear_system(p, hess, assembled=not differentiable)
-            return _pcg(lambda d: free * hvp(d), -r, precond, cfg.n_cg,
-                        cfg.cg_rtol, differentiable)
+            def solve_(hess):
+                hvp, precond = _linear_system(p, hess, assembled=not differentiable)
+                return _pcg(lambda d: free * hvp(d), -r, precond, cfg.n_cg,
+                            cfg.cg_rtol, differentiable)
 
-        dx, it = jax.lax.cond(done, lambda _: (jnp.zeros_like(x), jnp.int32(0)),
-                              newton_step, hess)
-        return x + dx, k + jnp.where(done, 0, 1), kcg + it, done, res
+            none = (jnp.zeros_like(x), jnp.int32(0), jnp.array(False))
+            return jax.lax.cond(done, lambda _: none, solve_, hess)
 
-    init = (x0, jnp.int32(0), jnp.int32(0), jnp.array(False), jnp.zeros((), x0.dtype))
-    x, k, kcg, _, res = _loop(cond, body, init, cfg.n_newton + 1, differentiable)
-    return x, SolveInfo(residual=res, n_newton=k, n_cg=kcg, converged=res <= cfg.tol)
+        dx, it, neg = newton_step(cfg.project_psd == "always")
+        if cfg.project_psd == "auto":  # indefinite: re-solve with the projected blocks
+            dx2, it2, _ = jax.lax.cond(neg, lambda: newton_step(True),
+                                       lambda: (dx, jnp.int32(0), neg))
+            dx, it = jnp.where(neg, dx2, dx), it + it2
+        keep = lambda dx: ((x, r, g, scale), jnp.array(True), jnp.int32(0))  # noqa: E731
+        search = lambda dx: _line_search(p, evaluate, x, r, g, scale, dx,  # noqa: E731
+                                         differentiable)
+        (x, r, g, scale), ok, nb = jax.lax.cond(done, keep, search, dx)
+        return (x, r, g, scale, k + jnp.where(done, 0, 1), kcg + it, kls + nb,
+                stalled | ~ok, done, res)
+
+    r0, g0, s0 = evaluate(x0)
+    zero_i = jnp.int32(0)
+    init = (x0, r0, g0, s0, zero_i, zero_i, zero_i, jnp.array(False), jnp.array(False),
+            jnp.zeros((), x0.dtype))
+    x, _, g, _, k, kcg, kls, _, _, res = _loop(cond, body, init, cfg.n_newton + 1,
+                                               differentiable)
+    return x, SolveInfo(residual=res, n_newton=k, n_cg=kcg, n_backtrack=kls,
+                        potential_change=g - g0, converged=res <= cfg.tol)
 
 
 @jax.custom_vjp
@@ -1040,29 +1355,45 @@ def prescribed_positions(model: ClothModel, state: ClothState, action) -> jax.Ar
     """(n_vertices, 3) positions with attachment targets and fixed vertices applied;
     targets of repeated attachment rows are averaged."""
     x = state.x
-    if not model.attach:
+    if action is None:
+        if model.attach:
+            raise ValueError(f"action: the model has {model.n_attach} attachment rows, "
+                             f"expected shape ({model.n_attach}, 3), got None")
         return x
     action = jnp.asarray(action, x.dtype)
     if action.shape != (model.n_attach, 3):
         raise ValueError(f"action: expected shape ({model.n_attach}, 3), got {action.shape}")
     uniq, inv, cnt = np.unique(np.asarray(model.attach), return_inverse=True,
                                return_counts=True)
+    if not model.attach:
+        return x
     tgt = jnp.zeros((len(uniq), 3), x.dtype).at[inv].add(action) / cnt[:, None]
     return x.at[uniq].set(tgt)
 
 
 def step_with_info(model: ClothModel, state: ClothState, action=None, f_ext=None):
-    """One implicit step; returns (new ClothState, SolveInfo).
+    """One implicit backward-Euler step; returns (new ClothState, SolveInfo).
 
     Args:
       model: ClothModel.
       state: ClothState at time t.
       action: (n_attach, 3) target positions of the attachment rows at t + dt [m]
-        (ignored / may be None when there are no attachments).
-      f_ext: (n_vertices, 3) external forces over the step [N], or None (the coupling
-        passes the MPM reaction averaged over its substeps, facts §4.1).
+        (None when the model has no attachments).
+      f_ext: (n_vertices, 3) external forces over the step [N], or None.
+
+    Returns:
+      (state at t + dt, SolveInfo).  The new state's ``residual`` is the solve's and
+      its ``n_unconverged`` is the input's plus one if the solve did not converge.
+
+    Raises:
+      ValueError: ``action`` or ``f_ext`` of the wrong shape, or an action given to a
+        model without attachments.
     """
     x_n, v_n = state.x, state.v
+    for name, a in (("state.x", x_n), ("state.v", v_n)):
+        if jnp.shape(a) != (model.n_vertices, 3):
+            raise ValueError(f"{name}: expected shape ({model.n_vertices}, 3), "
+                             f"got {jnp.shape(a)}")
     f_ext = jnp.zeros_like(x_n) if f_ext is None else jnp.asarray(f_ext, x_n.dtype)
     if f_ext.shape != x_n.shape:
         raise ValueError(f"f_ext: expected shape {x_n.shape}, got {f_ext.shape}")
@@ -1071,7 +1402,12 @@ def step_with_info(model: ClothModel, state: ClothState, action=None, f_ext=None
     h = model.dt
     x0 = free * (x_n + h * v_n + h * h * model.gravity) + (1 - free) * x_presc
     x, info = solve(_Inputs(model, x_n, v_n, x_presc, f_ext), x0)
-    return ClothState(x=x, v=(x - x_n) / h), info
+    failed = jnp.where(info.converged, 0.0, 1.0).astype(x.dtype)
+    new = ClothState(x=x, v=(x - x_n) / h,
+                     residual=jax.lax.stop_gradient(info.residual.astype(x.dtype)),
+                     n_unconverged=jax.lax.stop_gradient(
+                         jnp.asarray(state.n_unconverged, x.dtype) + failed))
+    return new, info
 
 
 def step(model: ClothModel, state: ClothState, action=None, f_ext=None) -> ClothState:
@@ -1079,30 +1415,47 @@ def step(model: ClothModel, state: ClothState, action=None, f_ext=None) -> Cloth
     return step_with_info(model, state, action, f_ext)[0]
 
 
-def rollout(model: ClothModel, state: ClothState, actions, f_ext=None,
-            checkpoint: bool = False):
-    """``lax.scan`` of :func:`step_with_info` over ``T`` steps (callers jit).
+def rollout(model: ClothModel, state: ClothState, actions=None, f_ext=None,
+            n_steps: int | None = None, *, checkpoint: Policy = "none", observe=None):
+    """``n_steps`` steps of :func:`step` through :func:`softmac_jax.scan.checkpointed_scan`
+    (not jitted: callers jit).
 
     Args:
-      actions: (T, n_attach, 3) attachment targets [m] (n_attach may be 0).
-      f_ext: (T, n_vertices, 3) external forces [N] or None.
-      checkpoint: rematerialise each step in the backward pass (less memory).
+      actions: (T, n_attach, 3) attachment targets per step [m], or None (a model
+        without attachments).
+      f_ext: (T, n_vertices, 3) external forces per step [N], or None.
+      n_steps: number of steps; defaults to the T of ``actions`` / ``f_ext``.
+      checkpoint: gradient-checkpoint policy: "none", "step", an int K or "sqrt"
+        (see :mod:`softmac_jax.scan`).
+      observe: optional ``f(state) -> pytree`` recorded after every step.
 
     Returns:
-      (final ClothState, (T, n_vertices, 3) positions, SolveInfo with (T,) leaves).
+      (final ClothState, observations stacked with a leading (T,) axis, or None).
+      ``final.n_unconverged`` counts the steps whose solve did not converge
+      (:func:`check_converged`).
+
+    Raises:
+      ValueError: no way to tell the number of steps, or inputs whose leading axes
+        disagree with it.
     """
-    actions = jnp.asarray(actions, state.x.dtype)
-    if f_ext is None:
-        f_ext = jnp.zeros((actions.shape[0],) + state.x.shape, state.x.dtype)
+    dtype = state.x.dtype
+    actions = None if actions is None else jnp.asarray(actions, dtype)
+    f_ext = None if f_ext is None else jnp.asarray(f_ext, dtype)
+    lengths = {name: a.shape[0] for name, a in (("actions", actions), ("f_ext", f_ext))
+               if a is not None}
+    if n_steps is None:
+        if not lengths:
+            raise ValueError("rollout: give n_steps, actions or f_ext")
+        n_steps = next(iter(lengths.values()))
+    for name, t in lengths.items():
+        if t != n_steps:
+            raise ValueError(f"{name}: expected a leading axis of n_steps = {n_steps}, got {t}")
 
     def body(s, inp):
-        s, info = step_with_info(model, s, inp[0], inp[1])
-        return s, (s.x, info)
+        s = step(model, s, *inp)
+        return s, (observe(s) if observe is not None else None)
 
-    if checkpoint:
-        body = jax.checkpoint(body)
-    final, (xs, info) = jax.lax.scan(body, state, (actions, f_ext))
-    return final, xs, info
+    return checkpointed_scan(body, state, (actions, f_ext), n_steps, checkpoint)
 
 
 def equilibrium(model: ClothModel, state: ClothState, action=None, f_ext=None,

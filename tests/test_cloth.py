@@ -33,7 +33,7 @@ TIGHT = cloth.SolverConfig(n_newton=10, n_cg=200, tol=1e-10, cg_rtol=1e-6,
 
 def _taco_actions(model, n_steps, dtype):
     """Rim points 181 / 205 rise 4r and move inward (2 + π/2) r over ``n_steps``
-    (the taco task's "choice 1" trajectory, facts §5.5)."""
+    (the taco task's "choice 1" trajectory)."""
     a0 = np.asarray(model.rest_x)[list(TACO_ATTACH)]
     t = np.linspace(0, 1, n_steps + 1)[1:]
     r = 0.3 * 5 / (np.pi / 2 + 3)
@@ -42,6 +42,17 @@ def _taco_actions(model, n_steps, dtype):
     acts[:, 1, 0] += (2 + np.pi / 2) * r * t
     acts[:, :2, 1] += 4 * r * t[:, None]
     return jnp.asarray(acts, dtype)
+
+
+def _rollout_info(model, state, actions, f_ext=None):
+    """(final state, (T, n, 3) positions, SolveInfo with (T,) leaves): a scan of
+    ``step_with_info`` (``cloth.rollout`` records only what ``observe`` returns)."""
+    def body(s, inp):
+        s, info = cloth.step_with_info(model, s, *inp)
+        return s, (s.x, info)
+
+    final, (xs, info) = jax.lax.scan(body, state, (actions, f_ext))
+    return final, xs, info
 
 
 def tortilla_model(dtype, solver=cloth.SolverConfig()):
@@ -403,13 +414,13 @@ def taco_rollout():
     """The tortilla folded by its rim points at the taco task's speed (200 steps)."""
     tort = tortilla_model(jnp.float32)
     acts = _taco_actions(tort, 200, jnp.float32)
-    fin, xs, info = jax.jit(lambda s: cloth.rollout(tort, s, acts))(cloth.init_state(tort))
+    fin, xs, info = jax.jit(lambda s: _rollout_info(tort, s, acts))(cloth.init_state(tort))
     return tort, acts, fin, xs, info
 
 
 def test_solver_converges_on_towel_and_tortilla_float32(taco_rollout):
     towel = towel_model(jnp.float32)
-    fin_t, _, info_t = jax.jit(lambda s: cloth.rollout(towel, s, jnp.zeros((200, 0, 3), jnp.float32)))(
+    fin_t, _, info_t = jax.jit(lambda s: _rollout_info(towel, s, jnp.zeros((200, 0, 3), jnp.float32)))(
         cloth.init_state(towel))
     tort, acts, fin_c, _, info_c = taco_rollout
     for fin, info, mdl in ((fin_t, info_t, towel), (fin_c, info_c, tort)):
@@ -428,7 +439,8 @@ def test_stress_towel_dropped_and_tortilla_folded(taco_rollout):
     towel = cloth.make_model(mesh.ClothMesh(v, towel_mesh.faces), k_stretch=1000.0,
                              k_bend=0.03, density=0.2, ground_height=0.0,
                              dtype=jnp.float32)
-    fin, xs, info = jax.jit(lambda s: cloth.rollout(towel, s, jnp.zeros((250, 0, 3), jnp.float32)))(
+    fin, xs = jax.jit(lambda s: cloth.rollout(towel, s, jnp.zeros((250, 0, 3), jnp.float32),
+                                              observe=lambda s: s.x))(
         cloth.init_state(towel))
     tort, _, fin2, xs2, _ = taco_rollout
     for mdl, traj in ((towel, xs), (tort, xs2)):
