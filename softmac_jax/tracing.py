@@ -789,6 +789,12 @@ def _side(model, tri, fn, vn, face, p, q, region):
     return jnp.where(_dot(p - q, N) >= 0, 1, -1).astype(jnp.int8)
 
 
+def _reach(disp, X):
+    """The largest distance from the surface at which a move of length disp may have
+    crossed it (disp plus round-off)."""
+    return disp * (1 + 1e-6) + jnp.finfo(X.dtype).eps * 16 * (1.0 + jnp.max(jnp.abs(X)))
+
+
 def _retrace(model, state, cloth_x, x, disp, bins, origin, fl):
     """Search the band, recompute sides, flip z where the side changed within reach."""
     n = x.shape[0]
@@ -817,10 +823,7 @@ def _retrace(model, state, cloth_x, x, disp, bins, origin, fl):
     found = jnp.any(hit, -1)
     o = jnp.sum(jnp.where(hit, jnp.asarray(model.nbr_flip.array, jnp.int8)[jnp.maximum(f_prev, 0)], 0),
                 -1).astype(jnp.int8)
-    dist = safe_norm(p - q)
-    disp_b = disp[ii] if jnp.ndim(disp) else disp
-    tiny = jnp.finfo(x.dtype).eps * 16 * (1.0 + jnp.max(jnp.abs(X)))
-    reach = dist <= disp_b * (1 + 1e-6) + tiny
+    reach = safe_norm(p - q) <= _reach(disp[ii] if jnp.ndim(disp) else disp, X)
     had = (f_prev >= 0) & near
     flip = had & found & reach & (s_prev != o * s_cur)
     lost = had & ~found & reach
@@ -904,15 +907,26 @@ def query_faces(model: TraceModel, cloth_x, cloth_v, x, face, z) -> ClothQuery:
         face=jnp.where(valid, face, -1).astype(jnp.int32), valid=valid)
 
 
-def query(model: TraceModel, state: TraceState, cloth_x, cloth_v, x) -> ClothQuery:
-    """The cloth as a collider at every particle (n_particles rows).
+def _rows(state, x, index):
+    """(x, face, z, side) of the queried particles: all, or ``index`` (n = padding)."""
+    if index is None:
+        return x, state.face, state.z, state.side
+    n = x.shape[0]
+    ii = jnp.minimum(index, n - 1)
+    return x[ii], jnp.where(index < n, state.face[ii], -1), state.z[ii], state.side[ii]
+
+
+def query(model: TraceModel, state: TraceState, cloth_x, cloth_v, x, index=None) -> ClothQuery:
+    """The cloth as a collider at the particles (n_particles rows, or len(index)).
 
     Args:
       state: the state of the last update, made with these x and cloth_x.
       cloth_x, cloth_v: (n_vertices, 3) positions [m] and velocities [m/s].
       x: (n_particles, 3) particle positions [m].
+      index: optional (m,) int32 particles to query (n_particles: an invalid row).
     """
-    return query_faces(model, cloth_x, cloth_v, x, state.face, state.z)
+    xr, face, z, _ = _rows(state, x, index)
+    return query_faces(model, cloth_x, cloth_v, xr, face, z)
 
 
 def query_band(model: TraceModel, state: TraceState, cloth_x, cloth_v, x):
@@ -922,11 +936,35 @@ def query_band(model: TraceModel, state: TraceState, cloth_x, cloth_v, x):
       (ClothQuery with band_capacity rows, index (band_capacity,) int32 into the
       particles, n_particles on padding rows, which are invalid).
     """
-    n = x.shape[0]
-    idx = state.band
-    ii = jnp.minimum(idx, n - 1)
-    face = jnp.where(idx < n, state.face[ii], -1)
-    return query_faces(model, cloth_x, cloth_v, x[ii], face, state.z[ii]), idx
+    return query(model, state, cloth_x, cloth_v, x, state.band), state.band
+
+
+def query_forecast(model: TraceModel, state: TraceState, cloth_x, cloth_v, x, x_new,
+                   index=None) -> ClothQuery:
+    """The cloth as a collider at moved positions x_new, before the move is traced.
+
+    Each particle keeps its current face (no new search); its side at x_new is the
+    side test of :func:`update_after_mpm` on that face, so a move that crosses the
+    locally oriented surface gives ``distance < 0`` and the normal toward the legal
+    side (the forecast contact model's "would penetrate" test).  Moves must be short
+    next to the faces (one substep).
+
+    Args:
+      x, x_new: (n_particles, 3) positions of the last update and forecast ones [m].
+      index: optional (m,) int32 particles to query (n_particles: an invalid row).
+    """
+    xr, face, z, side = _rows(state, x, index)
+    xn = x_new if index is None else x_new[jnp.minimum(index, x.shape[0] - 1)]
+    X = jax.lax.stop_gradient(cloth_x)
+    p = jax.lax.stop_gradient(xn)
+    tri = _face_vertices(model, X)
+    t = tri[jnp.maximum(face, 0)]
+    q, _, region = closest_point_triangle(p, t[:, 0], t[:, 1], t[:, 2])
+    fn = _face_normals(tri)
+    s_new = _side(model, tri, fn, _vertex_pseudonormals(model, tri, fn), face, p, q, region)
+    reach = safe_norm(p - q) <= _reach(safe_norm(p - jax.lax.stop_gradient(xr)), X)
+    flip = (face >= 0) & reach & (s_new != side)
+    return query_faces(model, cloth_x, cloth_v, xn, face, z ^ flip.astype(jnp.int8))
 
 
 def spread(model: TraceModel, face, weights, force):

@@ -214,6 +214,7 @@ INIT = jax.jit(tracing.init)
 UPDATE_MPM = jax.jit(tracing.update_after_mpm)
 UPDATE_CLOTH = jax.jit(tracing.update_after_cloth)
 QUERY = jax.jit(tracing.query)
+FORECAST = jax.jit(tracing.query_forecast)
 SPREAD = jax.jit(tracing.spread)
 
 
@@ -311,15 +312,21 @@ def test_overflow_flags_are_raised_exactly_when_over_capacity(disc_case):
 # ============================================================ penetration state
 
 
-def _run_paths(tm, X, paths):
-    """z and faces after each waypoint of per-particle paths (T, n, 3), mesh fixed."""
+def _run_paths(tm, X, paths, forecast=False):
+    """z and faces after each waypoint of per-particle paths (T, n, 3), mesh fixed
+    (and, with forecast, the forecast distances of each move before it is traced)."""
     st = INIT(tm, X, jnp.asarray(paths[0]))
-    zs, faces = [np.asarray(st.z)], [np.asarray(st.face)]
+    zs, faces, fc = [np.asarray(st.z)], [np.asarray(st.face)], []
     for t in range(1, len(paths)):
-        st = UPDATE_MPM(tm, st, X, jnp.asarray(paths[t - 1]), jnp.asarray(paths[t]))
+        x0, x1 = jnp.asarray(paths[t - 1]), jnp.asarray(paths[t])
+        if forecast:
+            fc.append(np.asarray(FORECAST(tm, st, X, jnp.zeros_like(X), x0, x1).distance))
+        st = UPDATE_MPM(tm, st, X, x0, x1)
         zs.append(np.asarray(st.z))
         faces.append(np.asarray(st.face))
     assert tracing.flags(st) == 0
+    if forecast:
+        return np.array(zs), np.array(faces), np.array(fc)
     return np.array(zs), np.array(faces)
 
 
@@ -417,10 +424,13 @@ def dome():
 def test_z_flips_once_through_faces_edges_and_vertices(dome):
     tm, paths, nc = dome["tm"], dome["paths"], dome["n_cross"]
     X = jnp.asarray(dome["mesh"].vertices)
-    zs, faces = _run_paths(tm, X, paths)
+    zs, faces, fc = _run_paths(tm, X, paths, forecast=True)
     assert np.all(faces[:, :nc] >= 0)
     np.testing.assert_array_equal(_n_flips(zs[:, :nc]), 1)
     np.testing.assert_array_equal(zs[-1, :nc], 1)
+    # the forecast of each move (before it is traced) has the sign the trace then gives
+    off = np.abs(fc) > 1e-9  # not the waypoint on the cloth itself
+    np.testing.assert_array_equal((fc < 0)[off], (zs[1:] == 1)[off])
     # and back: every particle returns to its legal side
     zs2, _ = _run_paths(tm, X, np.concatenate([paths, paths[::-1]]))
     np.testing.assert_array_equal(_n_flips(zs2[:, :nc]), 2)
@@ -677,9 +687,11 @@ def test_query_and_spread_gradients_match_finite_differences(collider_case):
     def loss(X, V, x):
         cq = tracing.query(tm, st, X, V, x)
         fv = tracing.spread(tm, cq.face, cq.weights, force * (1.0 + cq.distance[:, None]))
+        cf = tracing.query_forecast(tm, st, X, V, x, x + 1e-3 * c[1])
         return (jnp.sum(c[0] * cq.distance) + jnp.sum(c[1] * cq.normal)
                 + jnp.sum(c[2] * cq.velocity) + jnp.sum(c[3] * cq.point)
-                + jnp.sum(c[4] * cq.weights) + jnp.sum(c[5] * fv))
+                + jnp.sum(c[4] * cq.weights) + jnp.sum(c[5] * fv)
+                + jnp.sum(c[0] * cf.distance) + jnp.sum(c[2] * cf.normal))
 
     vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))
     args = [jnp.asarray(v), jnp.asarray(vel), jnp.asarray(x0)]
