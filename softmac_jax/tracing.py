@@ -38,7 +38,9 @@ Usage (one cloth, n particles)::
     tm = tracing.build(mesh, n_particles, search_radius=0.05)       # host, once
     ts = tracing.init(tm, cloth_x, x)                               # z = 0 everywhere
     # each MPM substep (cloth fixed):
-    cq = tracing.query(tm, ts, cloth_x, cloth_v, x)                 # contact uses cq
+    cq, idx = tracing.query_band(tm, ts, cloth_x, cloth_v, x)       # the collider
+    cf = tracing.query_forecast(tm, ts, cloth_x, cloth_v, x, x + v * dt, idx)
+    f_ext = tracing.spread(tm, cq.face, cq.weights, f_on_cloth)     # (n_vertices, 3)
     ts = tracing.update_after_mpm(tm, ts, cloth_x, x, x_new)
     # each cloth step (particles fixed):
     ts = tracing.update_after_cloth(tm, ts, cloth_x, cloth_x_new, x)
@@ -60,7 +62,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from softmac_jax.math import safe_div, safe_norm, safe_normalize, sum_last
+from softmac_jax.math import safe_norm, safe_normalize, sum_last
 from softmac_jax.types import pytree_dataclass, static_field
 
 # Region codes of :func:`closest_point_triangle`: the foot point lies in the face's
