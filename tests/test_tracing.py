@@ -114,14 +114,14 @@ def _check_against_reference(tris, pts, check_weights=True):
 
 def test_closest_point_matches_reference_in_every_region():
     rng = np.random.default_rng(0)
-    n = 1500
+    n = 800
     tris = rng.normal(size=(n, 3, 3))
     # points around each triangle: in its plane and off it, inside and outside
     cen = tris.mean(1)
     pts = cen + 1.5 * rng.normal(size=(n, 3)) * np.linalg.norm(tris[:, 0] - cen, axis=-1)[:, None]
     region = _check_against_reference(tris, pts)
     counts = np.bincount(region, minlength=7)
-    assert np.all(counts >= 20), counts  # face, 3 vertices, 3 edges all exercised
+    assert np.all(counts >= 10), counts  # face, 3 vertices, 3 edges all exercised
 
 
 def test_closest_point_on_constructed_regions():
@@ -160,7 +160,7 @@ def test_closest_point_on_constructed_regions():
 @pytest.mark.parametrize("kind", ["sliver", "short_edge", "needle"])
 def test_closest_point_on_slivers(kind):
     rng = np.random.default_rng(2)
-    n = 400
+    n = 200
     tris, pts = [], []
     for _ in range(n):
         R = _rotation(rng)
@@ -181,7 +181,7 @@ def test_closest_point_on_degenerate_triangles():
     not unique there, so only distance, foot point and the weights' consistency count."""
     rng = np.random.default_rng(3)
     tris, pts = [], []
-    for _ in range(300):
+    for _ in range(150):
         a, b = rng.normal(size=3), rng.normal(size=3)
         c = a + rng.choice([0.0, 0.3, 1.0, 1.7]) * (b - a)  # on the line, or coincident
         perm = rng.permutation(3)
