@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from softmac_jax import contact, mpm, sdf
+from softmac_jax.types import pytree_dataclass
 
 MODELS = ("grid", "particle", "forecast")
 # Central differences in float64: step FD_STEP gives truncation ~h^2 |f'''| and
@@ -233,6 +234,238 @@ def test_band_buffer_equals_all_particle_forecast(n_col, capacity):
     np.testing.assert_allclose(np.asarray(s_b.v), np.asarray(s_a.v), rtol=0, atol=1e-13)
     np.testing.assert_allclose(np.asarray(w_b), np.asarray(w_a), rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(float(aux_b["eq4_after"]), float(aux_a["eq4_after"]), rtol=1e-12)
+
+
+# ---------------------------------------------------------------------------
+# particle sharding: sharded == unsharded with colliders
+# ---------------------------------------------------------------------------
+
+# Sharded vs unsharded: the same arithmetic, the grid and reaction sums taken in
+# another order (two partial sums, then their sum): float64 round-off of one
+# substep, relative to the largest entry.
+SHARD_RTOL = 1e-12
+SHARD_CASES = [("grid", 2, {}), ("particle", 2, {}), ("forecast", 1, {}), ("forecast", 2, {}),
+               ("forecast", 2, dict(band_capacity=0.0)), ("forecast", 1, dict(iterations=2, normalize=False))]
+needs_two_devices = pytest.mark.skipif(len(jax.local_devices()) < 2, reason="needs 2 local devices (conftest sets 2)")
+
+
+def _f_ext(model):
+    """Per-particle external forces [N], ~ the particles' weight."""
+    m = mpm.particle_mass(model)
+    return jnp.asarray(np.random.default_rng(7).normal(size=(model.n_particles, 2))) * 9.8 * m[:, None]
+
+
+def _assert_close_rel(a, b, rtol, what):
+    a, b = np.asarray(a), np.asarray(b)
+    np.testing.assert_allclose(a, b, rtol=0, atol=rtol * max(np.abs(b).max(), 1e-300), err_msg=what)
+
+
+@needs_two_devices
+@pytest.mark.parametrize("kind,n_col,extra", SHARD_CASES)
+def test_sharded_contact_step_equals_unsharded(kind, n_col, extra):
+    """contact.step with model.particle_shards = 2 (particle stages on 30 + 30
+    particles, grid and reactions summed over the shards) equals the unsharded
+    step, with an external force per particle; momentum still balances:
+    dp = (sum f_ext - sum reaction forces) dt."""
+    model, s, cols, css = _momentum_scene()
+    cols, css = cols[:n_col], css[:n_col]
+    cfg = contact.ContactConfig.create(kind, stiffness=5e4, diagnostics=True, **extra)
+    f_ext = _f_ext(model)
+    s1, r1, aux1 = _step(model, s, cols, css, cfg, None, f_ext)
+    s2, r2, aux2 = _step(model.replace(particle_shards=2), s, cols, css, cfg, None, f_ext)
+    for name in ("x", "v", "F", "C"):
+        _assert_close_rel(getattr(s2, name), getattr(s1, name), SHARD_RTOL, name)
+    _assert_close_rel(jnp.stack(r2), jnp.stack(r1), SHARD_RTOL, "reactions")
+    assert sorted(aux1) == sorted(aux2)
+    for k in aux1:
+        _assert_close_rel(aux2[k], aux1[k], SHARD_RTOL, k)
+    w = jnp.stack(r1)
+    assert float(jnp.linalg.norm(w[:, :2])) > 1e-3  # there is contact
+    dp = mpm.momentum(model, s1) - mpm.momentum(model, s)
+    expected = (jnp.sum(f_ext, 0) - jnp.sum(w[:, :2], 0)) * model.dt
+    np.testing.assert_allclose(np.asarray(dp), np.asarray(expected), rtol=0, atol=MOMENTUM_ATOL)
+
+
+def _smooth_colliders():
+    """The momentum scene's sphere and, instead of its box, a tilted moving
+    half-space: SDFs without a max reduction.  (The box SDF's distance inside
+    is a max over axes, whose reverse mode XLA:CPU can miscompile when it
+    recomputes the compared values in different fusions: jit and eager
+    gradients then differ; see docs/contact.md.)"""
+    _, _, cols, css = _momentum_scene()
+    plane = sdf.Collider.create(sdf.half_space(2), friction=0.5)
+    ps = sdf.ColliderState.create([0.62, 0.36], [0.4], [-0.3, 0.1], [-2.0])
+    return (cols[0], plane), (css[0], ps)
+
+
+def _shard_loss(v, cs_pos, model, s, cols, css, cfg, wx, wr):
+    css = tuple(c.replace(position=p) for c, p in zip(css, cs_pos))
+    s1, r = contact.step(model, s.replace(v=v), cols, css, cfg)
+    return jnp.sum(wx * s1.x) + jnp.sum(wx * s1.v) + jnp.sum(wr * jnp.stack(r))
+
+
+_shard_grad = jax.jit(jax.value_and_grad(_shard_loss, argnums=(0, 1)))
+
+
+@needs_two_devices
+@pytest.mark.parametrize("kind", MODELS)
+def test_sharded_contact_gradients_equal_unsharded(kind):
+    """Gradients w.r.t. the particle velocities and the collider positions
+    through a sharded contact step (psum transposes) equal the unsharded ones."""
+    model, s, _, _ = _momentum_scene()
+    cols, css = _smooth_colliders()
+    cfg = contact.ContactConfig.create(kind, stiffness=5e4, band_capacity=1.0)  # one band buffer: one branch to compile
+    rng = np.random.default_rng(9)
+    wx = jnp.asarray(rng.normal(size=s.x.shape))
+    wr = jnp.asarray(rng.normal(size=(2, 3)))
+    pos = tuple(c.position for c in css)
+    a = _shard_grad(s.v, pos, model, s, cols, css, cfg, wx, wr)
+    b = _shard_grad(s.v, pos, model.replace(particle_shards=2), s, cols, css, cfg, wx, wr)
+    for la, lb in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        _assert_close_rel(lb, la, SHARD_RTOL, kind)
+    assert float(jnp.max(jnp.abs(a[1][1][0]))) > 0  # the collider position matters
+
+
+# ---------------------------------------------------------------------------
+# contact parameters: get_params / apply_params, gradients vs central FD
+# ---------------------------------------------------------------------------
+
+# Which parameters each model depends on continuously (the others must have a
+# zero gradient: d_hat only enters GRID not at all and FORECAST through the band
+# test, softness not PARTICLE, stiffness only PARTICLE, alpha only FORECAST).
+PARAM_COMPONENTS = [("friction", 0), ("friction", 1), ("d_hat", 0), ("d_hat", 1), ("softness", 0),
+                    ("softness", 1), ("stiffness", None), ("alpha", None)]
+ENTERS = {"grid": {"friction", "softness"}, "particle": {"friction", "d_hat", "stiffness"},
+          "forecast": {"friction", "softness", "alpha"}}
+# Relative FD step of each parameter: small enough that no particle (or node)
+# crosses a band or activation threshold (checked: the FD of a parameter that
+# enters only through such a test is exactly 0).
+PARAM_FD_REL = 1e-4
+EPS = np.finfo(np.float64).eps
+N_PARAM_STEPS = 2
+
+
+def _params_loss(cp, model, s, cols, css, cfg, wx, wr):
+    cols, cfg = contact.apply_params(cols, cfg, cp)
+    r = None
+    for _ in range(N_PARAM_STEPS):
+        s, r = contact.step(model, s, cols, css, cfg)
+        css = tuple(sdf.advance(c, model.dt) for c in css)
+    return jnp.sum(wx * s.x) + 0.1 * jnp.sum(wx * s.v) + jnp.sum(wr * jnp.stack(r))
+
+
+_params_value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(_params_loss),
+                                          in_axes=(0, None, None, None, None, None, None, None)))
+
+
+def _perturbed(p0, h_rel):
+    """The nominal params, then +h and -h along each PARAM_COMPONENTS entry (stacked)."""
+    rows, steps = [p0], []
+    for name, i in PARAM_COMPONENTS:
+        val = getattr(p0, name)
+        h = h_rel * float(val if i is None else val[i])
+        e = jnp.ones(()) if i is None else jnp.zeros(val.shape).at[i].set(1.0)
+        steps.append(h)
+        for sign in (1.0, -1.0):
+            rows.append(p0.replace(**{name: val + sign * h * e}))
+    return jax.tree.map(lambda *a: jnp.stack(a), *rows), steps
+
+
+@pytest.mark.parametrize("kind", MODELS)
+def test_contact_params_gradient_vs_fd(kind):
+    """d loss / d (friction, d_hat, softness per collider, stiffness, alpha) vs
+    central differences, float64, each component to GRAD_RTOL."""
+    model, s, _, _ = _momentum_scene()
+    cols, css = _smooth_colliders()
+    cfg = contact.ContactConfig.create(kind, stiffness=5e4, band_capacity=1.0)
+    p0 = contact.get_params(cols, cfg)
+    assert p0.friction.shape == (2,) and p0.stiffness.shape == ()
+    # A softer blend than the default beta = 666 / m, so that the GRID model's
+    # activation shell (s > 0.1: d < 2.3 / beta) reaches nodes with mass; wider
+    # bands; friction low enough that the contacts slide (a sticking contact,
+    # v_t = 0, does not depend on mu).
+    p0 = p0.replace(softness=jnp.asarray([40.0, 60.0]), d_hat=jnp.asarray([0.02, 0.03]),
+                    friction=jnp.asarray([0.05, 0.02]))
+    rng = np.random.default_rng(5)
+    wx = jnp.asarray(rng.normal(size=s.x.shape))
+    wr = jnp.asarray(rng.normal(size=(2, 3))) * 1e-3  # reactions ~ 1e3 N: terms of similar size
+    batch, steps = _perturbed(p0, PARAM_FD_REL)
+    val, g = _params_value_and_grad(batch, model, s, cols, css, cfg, wx, wr)
+    val = np.asarray(val)
+    for j, ((name, i), h) in enumerate(zip(PARAM_COMPONENTS, steps)):
+        fd = (val[1 + 2 * j] - val[2 + 2 * j]) / (2 * h)
+        gj = getattr(g, name)[0]
+        ad = float(gj if i is None else gj[i])
+        what = f"{kind} d loss / d {name}[{i}]"
+        assert np.isfinite(ad) and np.isfinite(fd), what
+        if name in ENTERS[kind]:
+            # resolvable: the FD's round-off eps |loss| / h is far below the tolerance
+            assert EPS * abs(val[0]) / abs(h) < 0.1 * GRAD_RTOL * abs(fd), f"{what}: too small to test ({fd})"
+            assert abs(ad - fd) <= GRAD_RTOL * abs(fd), f"{what}: autodiff {ad:.10g} vs FD {fd:.10g}"
+        else:
+            assert ad == 0.0 and fd == 0.0, f"{what}: expected no dependence, autodiff {ad}, FD {fd}"
+
+
+def test_contact_params_round_trip_and_shape_errors():
+    model, s, cols, css = _momentum_scene()
+    cfg = contact.ContactConfig.create("particle", stiffness=5e4)
+    p = contact.get_params(cols, cfg)
+    cols2, cfg2 = contact.apply_params(cols, cfg, p.replace(friction=p.friction * 2, alpha=p.alpha + 1))
+    assert float(cols2[1].friction) == 2 * float(cols[1].friction) and float(cfg2.alpha) == float(cfg.alpha) + 1
+    assert cfg2.kind == cfg.kind and cols2[0].shape is cols[0].shape
+    for field, bad in (("friction", p.friction[:1]), ("d_hat", jnp.zeros((2, 1))), ("stiffness", jnp.zeros(2)),
+                       ("alpha", jnp.zeros(1))):
+        with pytest.raises(ValueError, match=f"params.{field}"):
+            contact.apply_params(cols, cfg, p.replace(**{field: bad}))
+    with pytest.raises(TypeError, match="params"):
+        contact.apply_params(cols, cfg, mpm.get_params(model))
+
+
+# ---------------------------------------------------------------------------
+# the collider protocol: a collider plugged in through contact_query / contact_reaction
+# ---------------------------------------------------------------------------
+
+
+@pytree_dataclass
+class _AnchoredCollider:
+    """A rigid shape served through the method protocol whose reaction is not a
+    wrench but per-anchor forces (n_anchor, d), spread with weights the query
+    computed, as a cloth collider spreads its reaction to its vertices."""
+
+    shape: object
+    anchors: jax.Array  # (n_anchor, d) body points [m], relative to cstate.position
+    friction: jax.Array
+    d_hat: jax.Array
+    softness: jax.Array
+
+    def contact_query(self, cstate, x):
+        d, n = sdf.collider_sdf(self.shape, cstate, x)
+        r = x[:, None, :] - (cstate.position + self.anchors)[None]
+        w = jax.nn.one_hot(jnp.argmin(jnp.sum(r * r, -1), -1), self.anchors.shape[0], dtype=x.dtype)
+        return contact.ContactQuery(x=x, distance=d, normal=n, velocity=sdf.point_velocity(cstate, x), extra=w)
+
+    def contact_reaction(self, cstate, query, force):
+        return query.extra.T @ force  # (n_anchor, d)
+
+
+@pytest.mark.parametrize("kind", ["grid", "forecast"])  # node queries; particle queries (PARTICLE's too)
+def test_protocol_collider_gives_the_rigid_result(kind):
+    """A collider implementing the protocol as methods changes nothing in the
+    contact models: same state as the built-in rigid collider of the same shape,
+    and its own reaction form, whose sum is the rigid reaction's force."""
+    model, s, cols, css = _momentum_scene()
+    rigid = cols[1]
+    anchors = jnp.asarray([[-0.03, 0.08], [0.03, 0.08], [0.0, -0.1]])
+    mine = _AnchoredCollider(rigid.shape, anchors, rigid.friction, rigid.d_hat, rigid.softness)
+    cfg = contact.ContactConfig.create(kind, stiffness=5e4)
+    s_r, (w_r,), _ = _step(model, s, (rigid,), css[1:], cfg)
+    s_m, (f_m,), _ = _step(model, s, (mine,), css[1:], cfg)
+    np.testing.assert_array_equal(np.asarray(s_m.v), np.asarray(s_r.v))
+    assert f_m.shape == (3, 2)
+    np.testing.assert_allclose(np.asarray(jnp.sum(f_m, 0)), np.asarray(w_r[:2]), rtol=1e-12, atol=1e-12)
+    assert float(jnp.max(jnp.abs(f_m))) > 0  # there is contact
+    with pytest.raises(TypeError, match="colliders"):
+        contact.step(model, s, (object(),), css[1:], cfg)
 
 
 # ---------------------------------------------------------------------------
