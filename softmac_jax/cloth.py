@@ -251,6 +251,8 @@ class SolveInfo(NamedTuple):
       n_newton:  () Newton iterations used (int32).
       n_cg:      () CG iterations used over all Newton iterations (int32).
       n_backtrack: () line-search step halvings over all Newton iterations (int32).
+      n_projected: () Newton iterations solved with the PSD-projected membrane blocks
+        (int32; see ``SolverConfig.project_psd``).
       potential_change: () g(returned x) − g(initial guess) [J]; <= 0 up to round-off
         (the line search only accepts steps that decrease g).
       converged: () whether residual <= tol (bool).
@@ -260,6 +262,7 @@ class SolveInfo(NamedTuple):
     n_newton: jax.Array
     n_cg: jax.Array
     n_backtrack: jax.Array
+    n_projected: jax.Array
     potential_change: jax.Array
     converged: jax.Array
 
@@ -1262,56 +1265,65 @@ def _line_search(p, evaluate, x, r, g, scale, dx, differentiable):
 def _newton(p: _Inputs, x0: jax.Array, differentiable: bool):
     """Damped Newton–CG on g.  Iteration k holds x_k with its residual (free rows of
     ∇g) and potential; it stops if the residual is below tol, k equals n_newton or the
-    previous line search failed; otherwise it solves for the Newton step (PSD Newton
-    Hessian) and line-searches along it.  The reported residual is that of the
-    returned x."""
+    previous line search failed; otherwise it solves for the Newton step and
+    line-searches along it.  With ``project_psd="auto"`` an iteration whose CG meets
+    negative curvature takes no step but has the next loop pass solve again with the
+    projected membrane blocks (one loop body, so reverse mode compiles one copy of the
+    solve).  The reported residual is that of the returned x."""
     cfg = p.model.solver
     free = _free_mask(p.model, x0.dtype)
+    auto = cfg.project_psd == "auto"
+    exact_bending = not cfg.gauss_newton_bending
 
     def evaluate(x):
         g, scale = _potential(x, p)
         return free * _grad_objective(x, p), g, scale
 
+    def hessian(x, done, project):
+        if not auto:
+            return _element_hessian_where(~done, p.model, x, exact_bending,
+                                          cfg.project_psd == "always")
+        fns = [lambda x: element_hessian(p.model, x, exact_bending, False),
+               lambda x: element_hessian(p.model, x, exact_bending, True)]
+        zeros = lambda x: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype),  # noqa: E731
+                                       jax.eval_shape(fns[0], x))
+        return jax.lax.switch(jnp.where(done, 0, jnp.where(project, 2, 1)),
+                              [zeros] + fns, x)
+
     def cond(c):
-        return ~c[8]
+        return ~c[-2]
 
     def body(c):
-        x, r, g, scale, k, kcg, kls, stalled, _, _ = c
+        x, r, g, scale, k, kcg, kls, kproj, project, stalled, _, _ = c
         res = _accel_rms(r, p)
         done = (res <= cfg.tol) | (k >= cfg.n_newton) | stalled
 
-        def newton_step(project):
-            hess = _element_hessian_where(~done, p.model, x, not cfg.gauss_newton_bending,
-                                          project)
+        def solve_(hess):
+            hvp, precond = _linear_system(p, hess, assembled=not differentiable)
+            return _pcg(lambda d: free * hvp(d), -r, precond, cfg.n_cg, cfg.cg_rtol,
+                        differentiable)
 
-            def solve_(hess):
-                hvp, precond = _linear_system(p, hess, assembled=not differentiable)
-                return _pcg(lambda d: free * hvp(d), -r, precond, cfg.n_cg,
-                            cfg.cg_rtol, differentiable)
-
-            none = (jnp.zeros_like(x), jnp.int32(0), jnp.array(False))
-            return jax.lax.cond(done, lambda _: none, solve_, hess)
-
-        dx, it, neg = newton_step(cfg.project_psd == "always")
-        if cfg.project_psd == "auto":  # indefinite: re-solve with the projected blocks
-            dx2, it2, _ = jax.lax.cond(neg, lambda: newton_step(True),
-                                       lambda: (dx, jnp.int32(0), neg))
-            dx, it = jnp.where(neg, dx2, dx), it + it2
+        none = lambda _: (jnp.zeros_like(x), jnp.int32(0), jnp.array(False))  # noqa: E731
+        dx, it, neg = jax.lax.cond(done, none, solve_, hessian(x, done, project))
+        retry = (neg & ~project & ~done) if auto else jnp.array(False)
+        skip = done | retry
         keep = lambda dx: ((x, r, g, scale), jnp.array(True), jnp.int32(0))  # noqa: E731
         search = lambda dx: _line_search(p, evaluate, x, r, g, scale, dx,  # noqa: E731
                                          differentiable)
-        (x, r, g, scale), ok, nb = jax.lax.cond(done, keep, search, dx)
-        return (x, r, g, scale, k + jnp.where(done, 0, 1), kcg + it, kls + nb,
-                stalled | ~ok, done, res)
+        (x, r, g, scale), ok, nb = jax.lax.cond(skip, keep, search, dx)
+        used_proj = ~done & (project if auto else cfg.project_psd == "always")
+        return (x, r, g, scale, k + jnp.where(skip, 0, 1), kcg + it, kls + nb,
+                kproj + jnp.where(used_proj, 1, 0), retry, stalled | ~ok, done, res)
 
     r0, g0, s0 = evaluate(x0)
-    zero_i = jnp.int32(0)
-    init = (x0, r0, g0, s0, zero_i, zero_i, zero_i, jnp.array(False), jnp.array(False),
-            jnp.zeros((), x0.dtype))
-    x, _, g, _, k, kcg, kls, _, _, res = _loop(cond, body, init, cfg.n_newton + 1,
-                                               differentiable)
+    zi, zb = jnp.int32(0), jnp.array(False)
+    init = (x0, r0, g0, s0, zi, zi, zi, zi, zb, zb, zb, jnp.zeros((), x0.dtype))
+    n_pass = (2 * cfg.n_newton if auto else cfg.n_newton) + 1
+    x, _, g, _, k, kcg, kls, kproj, _, _, _, res = _loop(cond, body, init, n_pass,
+                                                          differentiable)
     return x, SolveInfo(residual=res, n_newton=k, n_cg=kcg, n_backtrack=kls,
-                        potential_change=g - g0, converged=res <= cfg.tol)
+                        n_projected=kproj, potential_change=g - g0,
+                        converged=res <= cfg.tol)
 
 
 @jax.custom_vjp
