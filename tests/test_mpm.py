@@ -446,6 +446,81 @@ def test_gradient_vs_fd(grad_scene, kind):
         _assert_grad(float(getattr(g_params.materials, name)[k] * val), _central(f, FD_H), f"{kind.name} {name}")
 
 
+# Every group of mpm.Params (materials, dt, gravity, particle volumes, wall
+# friction): per component, central differences with a relative step
+# PARAMS_FD_REL, at which no particle changes cell anywhere in the rollout
+# (checked: the stencil base of every particle at every substep is the same
+# at +h and -h as at the nominal parameters).  Measured FD-vs-autodiff error at
+# 1e-4: <= 1.4e-7 relative (float64).
+PARAMS_FD_REL = 1e-4
+PARAM_GROUP_COMPONENTS = (
+    [(f"materials.{name}", k) for k in range(N_KINDS) for name in ("E", "nu", "rho")]
+    + [("materials.yield_stress", int(Material.PLASTIC)), ("materials.friction_angle", int(Material.SAND)),
+       ("materials.viscosity", int(Material.LIQUID))]
+    + [("dt", None), ("gravity", 0), ("gravity", 1), ("wall_friction", None)]
+    # the lowest particle of each blob (the ones that reach the friction floor)
+    + [("particle_vol", int(np.argmin(np.where(BLOB == k, X_LOW[:, 1], np.inf)))) for k in range(N_KINDS)]
+)
+
+
+def _get_path(tree, path):
+    for name in path.split("."):
+        tree = getattr(tree, name)
+    return tree
+
+
+def _set_path(tree, path, value):
+    head, _, rest = path.partition(".")
+    return tree.replace(**{head: _set_path(getattr(tree, head), rest, value) if rest else value})
+
+
+@pytest.mark.parametrize("group", ["materials", "dt", "gravity", "wall_friction", "particle_vol"])
+def test_params_gradient_vs_fd(grad_scene, group):
+    """d loss / d mpm.Params, each component of each parameter group."""
+    model, v0, acts = grad_scene["model"], grad_scene["v0"], grad_scene["acts"]
+    g_params = grad_scene["grads"][0]
+    assert isinstance(g_params, mpm.Params)
+    p0 = mpm.get_params(model)
+    x0 = jnp.asarray(X_LOW)
+    w = _loss_weights(N2, 2, 12)
+    _, bases0 = _fwd_bases(p0, model, x0, v0, acts, w)
+    for path, i in [c for c in PARAM_GROUP_COMPONENTS if c[0].split(".")[0] == group]:
+        val = _get_path(p0, path)
+        ref = float(val if i is None else val[i]) or float(jnp.linalg.norm(p0.gravity))  # gravity[0] = 0
+        h = PARAMS_FD_REL * abs(ref)
+        e = jnp.ones(()) if i is None else jnp.zeros(val.shape).at[i].set(1.0)
+        (fp, bp), (fm, bm) = (_fwd_bases(_set_path(p0, path, val + sgn * h * e), model, x0, v0, acts, w)
+                              for sgn in (1.0, -1.0))
+        assert bool(jnp.all(bp == bases0)) and bool(jnp.all(bm == bases0)), f"{path}[{i}]: a particle changed cell"
+        gi = _get_path(g_params, path)
+        _assert_grad(float(gi if i is None else gi[i]), (float(fp) - float(fm)) / (2 * h), f"{path}[{i}]")
+
+
+@jax.jit
+def _fwd_bases(params, model, x0, v0, actions, w):
+    """Loss of the _grad2 rollout and every particle's stencil base after every substep."""
+    model = mpm.apply_params(model, params)
+    final, bases = mpm.rollout(model, mpm.init_state(model, x0, v0), actions,
+                               observe=lambda s: mpm.stencil(model, s.x).base)
+    return _loss(final, w), bases
+
+
+def test_apply_params_checks_shapes_and_type():
+    model = _model2()
+    p = mpm.get_params(model)
+    assert mpm.apply_params(model, p).materials.E.shape == (N_KINDS,)
+    bad = {"materials.E": jnp.zeros(N_KINDS + 1), "dt": jnp.zeros(1), "gravity": jnp.zeros(3),
+           "particle_vol": jnp.zeros(N2 - 1), "wall_friction": jnp.zeros(2)}
+    for path, value in bad.items():
+        with pytest.raises(ValueError, match=f"params.{path}"):
+            mpm.apply_params(model, _set_path(p, path, value))
+    with pytest.raises(TypeError, match="params"):
+        mpm.apply_params(model, model.materials)
+    # the leaves follow the model's dtype
+    m32 = _model2(dtype=np.float32)
+    assert mpm.apply_params(m32, mpm.get_params(model)).dt.dtype == jnp.float32
+
+
 # ===========================================================================
 # Float32: 1,000-substep gradients, stress, hypothesis scenes
 # ===========================================================================
@@ -862,3 +937,62 @@ def test_bad_state_and_action_shapes():
         mpm.rollout(model, state)
     with pytest.raises(ValueError, match="checkpoint policy"):
         jax.eval_shape(lambda s: mpm.rollout(model, s, n_steps=4, checkpoint="never"), state)
+
+
+# ===========================================================================
+# External forces per particle (f_ext)
+# ===========================================================================
+
+# The same impulses f dt reach P2G by either route: equal to round-off.
+F_EXT_ATOL = 1e-13
+
+
+@jax.jit
+def _roll_controls(model, state, actions, f_ext):
+    return mpm.rollout(model, state, actions, f_ext)[0]
+
+
+def test_f_ext_equals_the_group_action_it_spreads():
+    """f_ext = action[group] per particle gives the group-action rollout, and
+    action + f_ext add up (the impulse (a + f) dt)."""
+    model, x, v, acts = _ck_scene()
+    state = mpm.init_state(model, x, v)
+    grp = np.asarray(model.particle_group)
+    spread = jnp.asarray(np.where((grp >= 0)[None, :, None], np.asarray(acts)[:, np.maximum(grp, 0)], 0.0))
+    extra = jnp.asarray(np.random.default_rng(3).normal(size=spread.shape) * 1e-3)
+    a = _roll_controls(model, state, acts, None)
+    b = _roll_controls(model, state, None, spread)
+    c = _roll_controls(model, state, acts, extra)
+    d = _roll_controls(model, state, None, spread + extra)
+    for name in ("x", "v", "F", "C"):
+        np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=F_EXT_ATOL, err_msg=name)
+        np.testing.assert_allclose(getattr(d, name), getattr(c, name), rtol=0, atol=F_EXT_ATOL, err_msg=name)
+    assert float(jnp.max(jnp.abs(c.x - a.x))) > 1e-9  # the extra force did something
+
+
+def test_f_ext_momentum_is_the_impulse():
+    """Away from the walls one substep changes the momentum by (sum f + M g) dt."""
+    model, x, v, acts = _ck_scene()
+    state = mpm.init_state(model, x, v)
+    f = jnp.asarray(np.random.default_rng(4).normal(size=state.x.shape))
+    s1 = _roll_controls(model, state, None, f[None])
+    dp = mpm.momentum(model, s1) - mpm.momentum(model, state)
+    m = mpm.particle_mass(model)
+    scale = float(jnp.sum(m * jnp.linalg.norm(state.v, axis=-1)))
+    expected = (jnp.sum(f, 0) + jnp.sum(m) * model.gravity) * model.dt
+    np.testing.assert_allclose(dp, expected, rtol=0, atol=LINEAR_RTOL * scale)
+
+
+def test_f_ext_shapes_are_checked():
+    model, x, v, acts = _ck_scene()
+    state = mpm.init_state(model, x, v)
+    n = model.n_particles
+    for bad in (jnp.zeros((n - 1, 2)), jnp.zeros((n, 3)), jnp.zeros(n)):
+        with pytest.raises(ValueError, match="f_ext: expected shape"):
+            jax.eval_shape(lambda s, f: mpm.step(model, s, None, f), state, bad)
+    with pytest.raises(ValueError, match="f_ext"):
+        mpm.rollout(model, state, acts, jnp.zeros((N_CK + 1, n, 2)))
+    with pytest.raises(ValueError, match="actions"):
+        mpm.rollout(model, state, acts, n_steps=N_CK - 1)
+    out = jax.eval_shape(lambda s: mpm.rollout(model, s, f_ext=jnp.zeros((3, n, 2)), observe=lambda t: t.x[0]), state)
+    assert out[1].shape == (3, 2)

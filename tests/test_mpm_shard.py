@@ -86,6 +86,29 @@ def test_sharded_gradients_equal_unsharded():
         assert float(jnp.max(jnp.abs(g))) > 1e-9
 
 
+N_F_EXT = 5
+F_EXT = jnp.asarray(np.random.default_rng(5).normal(size=(N_F_EXT, MODEL1.n_particles, 3)) * 1e-3)
+
+
+def _f_ext_loss(f_ext, model):
+    final = mpm.rollout(model, STATE, ACTIONS[:N_F_EXT], f_ext)[0]
+    w = jnp.cos(jnp.arange(final.x.size, dtype=final.x.dtype)).reshape(final.x.shape)
+    return jnp.sum(w * final.x) + jnp.sum(w * final.v)
+
+
+_f_ext_value_and_grad = jax.jit(jax.value_and_grad(_f_ext_loss))
+
+
+def test_sharded_f_ext_equals_unsharded():
+    """Per-particle forces are split with the particles (and their gradient gathered back)."""
+    va, ga = _f_ext_value_and_grad(F_EXT, MODEL1)
+    vb, gb = _f_ext_value_and_grad(F_EXT, MODEL2)
+    np.testing.assert_allclose(float(vb), float(va), rtol=STATE_ATOL)
+    scale = float(jnp.max(jnp.abs(ga)))
+    assert scale > 1e-9 and ga.shape == F_EXT.shape
+    np.testing.assert_allclose(gb, ga, rtol=0, atol=GRAD_RTOL * scale)
+
+
 def test_sharded_step_under_vmap():
     """A batch of two scenes (different initial velocities), sharded inside vmap."""
     vs = jnp.stack([STATE.v, -STATE.v])
