@@ -1,9 +1,9 @@
 """Host-side triangle meshes for the cloth simulator: builders, loading, validation.
 
-Everything here is plain numpy and runs once, before anything is traced
-(``../shared/STYLE.md`` §2.15).  :func:`build_topology` derives the static tables the
-cloth step needs (edges, hinge quadruples, per-triangle rest frames, lumped vertex
-areas) and :func:`validate_mesh` rejects meshes the simulator cannot handle.
+Everything here is plain numpy and runs once on the host, before anything is traced.
+:func:`build_topology` derives the static tables the cloth step needs (edges, hinge
+quadruples, per-triangle rest frames, lumped vertex areas) and :func:`validate_mesh`
+rejects meshes the simulator cannot handle.
 
 Procedural builders:
 
@@ -13,9 +13,8 @@ Procedural builders:
   (the tortilla of the taco task: 8 rings, 217 vertices, 384 faces).  Vertex 0 is the
   centre; ring ``r`` starts at index ``1 + 3 r (r - 1)`` on the ``+z`` axis and walks
   towards ``+x``, so on the 8-ring disc 169 / 181 / 193 / 205 are the ``+z / +x / -z /
-  -x`` rim points, matching the attachment indices of the taco task
-  (``../shared/reference/softmac_facts.md`` §5.5).
-* :func:`mobius` -- a Möbius strip (non-orientable; for the penetration-tracing issue).
+  -x`` rim points, matching the attachment indices of the taco task.
+* :func:`mobius` -- a Möbius strip (non-orientable: the cloth step needs no consistent winding).
 
 Meshes from files go through :func:`load_mesh` (trimesh, OBJ/PLY/..., loaded with
 ``process=False`` so the vertex order of the file is kept: attachment indices refer to
