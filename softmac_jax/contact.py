@@ -66,10 +66,17 @@ on the collider at those query points into the collider's own reaction form
 (it must be linear in the forces: sharded scenes sum per-shard reactions).
 Rigid ``sdf.Collider`` s are built in.  Any other collider (e.g. a cloth mesh)
 plugs in without changes here by being a pytree with ``friction``, ``d_hat``
-and ``softness`` leaves and ``replace``, and two methods::
+and ``softness`` leaves and ``replace``, and two methods (a third optional)::
 
     collider.contact_query(cstate, x) -> ContactQuery
     collider.contact_reaction(cstate, query, force) -> reaction (any pytree)
+    collider.contact_forecast_query(cstate, query, x_star) -> ContactQuery
+
+The last is the FORECAST model's "would the advected particle penetrate" test
+at x* = x + v dt, given the query at the particles' positions x (a traced
+collider such as a cloth needs where the particle started); without it,
+``contact_query(cstate, x_star)`` is used.  ``query.x`` are the points the
+forces of ``contact_reaction`` act at ((n, d) forces on the collider [N]).
 
 Sharding: with ``model.particle_shards`` = k > 1 the particle stages run on
 n/k particles per device through ``mpm.map_particle_shards`` (grid quantities
@@ -285,6 +292,11 @@ class RigidInterface:
         return ContactQuery(x=x, distance=d, normal=n, velocity=sdf.point_velocity(cstate, x))
 
     @staticmethod
+    def forecast_query(collider, cstate, query: ContactQuery, x_star: jax.Array) -> ContactQuery:
+        """The query at the advected points x* (n, d) of ``query``'s points."""
+        return RigidInterface.query(collider, cstate, x_star)
+
+    @staticmethod
     def reaction(collider, cstate, query: ContactQuery, force: jax.Array) -> jax.Array:
         """(d + n_rot,) total force [N] and torque [N m] about ``cstate.position``
         of the forces (n, d) applied at the query points."""
@@ -301,12 +313,17 @@ class _MethodInterface:
         return collider.contact_query(cstate, x)
 
     @staticmethod
+    def forecast_query(collider, cstate, query, x_star):
+        fq = getattr(collider, "contact_forecast_query", None)
+        return fq(cstate, query, x_star) if callable(fq) else collider.contact_query(cstate, x_star)
+
+    @staticmethod
     def reaction(collider, cstate, query, force):
         return collider.contact_reaction(cstate, query, force)
 
 
 def collider_interface(collider):
-    """The protocol object (``query``, ``reaction``) that serves ``collider``.
+    """The protocol object (``query``, ``forecast_query``, ``reaction``) that serves ``collider``.
 
     ``sdf.Collider`` -> :class:`RigidInterface`; an object with
     ``contact_query`` and ``contact_reaction`` methods -> those methods.
@@ -481,7 +498,7 @@ def _particle_targets(model: mpm.Model, x, v_init, colliders, cstates, bands=Non
         s = _blend_s(col, d)[:, None]
         v_bl = s * v_out + (1.0 - s) * v
         v1 = jnp.where((inband & (vn < 0))[:, None], v_bl, v)
-        q_star = _query(col, cs, x + dt * v1)
+        q_star = collider_interface(col).forecast_query(col, cs, q, x + dt * v1)
         push = jnp.where(inband & (q_star.distance < 0), q_star.distance / dt, 0.0)
         v2 = v1 - push[:, None] * q_star.normal
         v_new = jnp.where(inband[:, None], v2, v)

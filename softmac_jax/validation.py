@@ -22,22 +22,13 @@ Cases:
   against the planar experimental scaling (``RUNOUT_LAWS``).
 
 Wall placement.  A domain wall acts on the grid nodes of its band (``bound``
-nodes); a particle is held only once its stencil lies mostly on band nodes.
-Material resting against a wall therefore sits one node *into* the band: a
-particle at (bound - 1) dx from the origin keeps 1/8 of its stencil weight on
-free nodes.  ``mpm.make_model`` therefore admits particles in
-[(bound - 1) dx, (n - bound) dx] (``mpm.interior_bounds``).  A block placed
-one node further in, at [bound dx, (n - 1 - bound) dx] (``placement="interior"``,
-the validator's interval before this study), slumps about one cell into every
-wall it touches; for a liquid column that
-slump is a small dam break (peak speeds 0.3-0.6 m/s in a 0.2 m column) whose
-disorder leaves cell-row pressure errors of tens of percent (86 % in the
-worst row at 8 x 16 cells) that viscosity does not remove, and a fluid edge
-one node from the band on one side only keeps a circulation going along that
-wall (3e-2 m/s after 2 s).  The scenes
-here therefore place material flush with the walls' rest position
-(``placement="rest"``: (bound - 1) dx); ``placement="interior"`` reproduces the
-one-node-further-in placement for comparison.
+nodes), so material at rest against a wall sits one node *into* the band
+(``mpm.interior_bounds``: [(bound - 1) dx, (n - bound) dx] from the origin).
+The scenes place material flush with that rest position
+(``placement="rest"``); ``placement="interior"`` puts it one node further in,
+where it first slumps about one cell into every wall it touches (for a liquid
+column a small dam break that spoils the hydrostatic pressure; see
+``docs/mpm.md``).
 
 Units: SI with the 2D convention of ``mpm``: volumes are areas [m^2],
 densities [kg/m^2], stresses and pressures [N/m] (rho = 1000 reads as water
@@ -59,9 +50,8 @@ G = 9.8  # gravitational acceleration of every scene [m/s^2]
 
 # Martin & Moyce (1952), Phil. Trans. R. Soc. Lond. A 244, 312-324, Fig. 3:
 # surge-front position Z = z/a against T = t sqrt(2 g / a) for a column of base
-# a and height n^2 a with n^2 = 2, at two column sizes.  Values as digitised in
-# PySPH (pypr/pysph, pysph/examples/db_exp_data.py, "data for n^2=2 ... from
-# Figure 3").  A square-column (n^2 = 1) series could not be cited reliably.
+# a and height n^2 a with n^2 = 2, at two column sizes, as digitised in PySPH's
+# dam-break example data (source details in docs/mpm.md).
 MARTIN_MOYCE = {
     "n2": 2,
     "a=1.125in": np.array(
@@ -295,10 +285,8 @@ def hydrostatic_column(
     A depth row is a cell row of the initial particle lattice (``ppc``
     particle rows).  The particle pressure carries sub-cell alternating
     modes that the grid does not see (null space of the quadratic B-spline
-    transfer with ppc^2 particles per node): +-2 % between the two particle
-    rows of a cell, and between neighbouring particle columns +-30 % next to
-    the side walls decaying to +-2 % at the centre (measured at 8 x 16 cells);
-    cell-row means cancel them.  Its reference is the mean of
+    transfer with ppc^2 particles per node; sizes in docs/mpm.md); cell-row
+    means cancel them.  Its reference is the mean of
     rho g (H - y) over its particles in the initial configuration (H the block
     top), i.e. the weight of liquid above per unit width, so the
     compressibility (g H / c^2) does not enter.  Rows whose

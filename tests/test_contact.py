@@ -447,6 +447,10 @@ class _AnchoredCollider:
     def contact_reaction(self, cstate, query, force):
         return query.extra.T @ force  # (n_anchor, d)
 
+    def contact_forecast_query(self, cstate, query, x_star):
+        assert query.x.shape == x_star.shape  # the query at the start points comes along
+        return self.contact_query(cstate, x_star)
+
 
 @pytest.mark.parametrize("kind", ["grid", "forecast"])  # node queries; particle queries (PARTICLE's too)
 def test_protocol_collider_gives_the_rigid_result(kind):
