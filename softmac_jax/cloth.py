@@ -766,7 +766,8 @@ def _local_jacobian(grad_fn, z):
 
 def _membrane_hessian(d1, d2, dm_inv, area, k, project=False):
     """(9, 9, n_faces) closed-form ∂²E_m/∂(x0, x1, x2)² from edge vectors, exact or
-    (``project``) projected to positive semi-definite.
+    (``project``: a Python bool, or a traced bool selecting at run time) projected to
+    positive semi-definite.
 
     With f = (f1, f2) the columns of F, c = f1 × f2, d = |c|, s = sqrt(tr C + 2 d),
     q = ∂(d²/2)/∂f = (f2 × c, c × f1), Q = ∂q/∂f and w = f + q/d, the Hessian in f is
@@ -799,10 +800,7 @@ def _membrane_hessian(d1, d2, dm_inv, area, k, project=False):
     ka = k * area
     outer = lambda a, b: a[:, None] * b[None, :]  # noqa: E731
     eye6 = jnp.asarray(np.eye(6), dt)[:, :, None]
-    if project:
-        hf = _membrane_hessian_psd(f1, f2, f11, f22, f12, c, d, inv_d, inv_s, big, ka,
-                                   eye6, outer)
-    else:
+    if project is not True:
         q = jnp.concatenate([jnp.stack(_cross(f2, c)), jnp.stack(_cross(c, f1))])  # (6, F)
         w = jnp.concatenate([f1, f2]) + q * inv_d
         i3 = jnp.asarray(np.eye(3), dt)[:, :, None]
@@ -813,6 +811,10 @@ def _membrane_hessian(d1, d2, dm_inv, area, k, project=False):
         hf = (ka * (1.0 - inv_s) * eye6
               + ka * inv_s ** 3 * outer(w, w) + ka * inv_d ** 3 * inv_s * outer(q, q)
               - ka * inv_d * inv_s * dq)
+    if project is not False:  # True, or a traced bool: both, then a select
+        hf_psd = _membrane_hessian_psd(f1, f2, f11, f22, f12, c, d, inv_d, inv_s, big, ka,
+                                       eye6, outer)
+        hf = hf_psd if project is True else jnp.where(project, hf_psd, hf)
     hf = hf.reshape(2, 3, 2, 3, -1)  # [α, i, β, j, face]
     g12 = dm_inv.transpose(1, 2, 0)  # (corner 1..2, α, F)
     g = jnp.concatenate([-(g12[:1] + g12[1:]), g12])  # (3 corners, 2, F)
@@ -867,7 +869,8 @@ def _membrane_hessian_psd(f1, f2, f11, f22, f12, c, d, inv_d, inv_s, big, ka, ey
 def element_hessian(model: ClothModel, x: jax.Array, exact_bending: bool = True,
                     project_psd: bool = False) -> ElementHessian:
     """Per-element Hessian of g at x.  The membrane part is exact, or with
-    ``project_psd`` projected to positive semi-definite (:func:`_membrane_hessian`);
+    ``project_psd`` (a bool, or a traced bool) projected to positive semi-definite
+    (:func:`_membrane_hessian`);
     the bending part is exact, or with ``exact_bending=False`` its Gauss–Newton term
     k w ∇θ ∇θᵀ only (positive semi-definite, rank one per hinge, stored as the
     (12, n_hinges) factor sqrt(k w) ∇θ)."""
@@ -1281,14 +1284,8 @@ def _newton(p: _Inputs, x0: jax.Array, differentiable: bool):
 
     def hessian(x, done, project):
         if not auto:
-            return _element_hessian_where(~done, p.model, x, exact_bending,
-                                          cfg.project_psd == "always")
-        fns = [lambda x: element_hessian(p.model, x, exact_bending, False),
-               lambda x: element_hessian(p.model, x, exact_bending, True)]
-        zeros = lambda x: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype),  # noqa: E731
-                                       jax.eval_shape(fns[0], x))
-        return jax.lax.switch(jnp.where(done, 0, jnp.where(project, 2, 1)),
-                              [zeros] + fns, x)
+            project = cfg.project_psd == "always"
+        return _element_hessian_where(~done, p.model, x, exact_bending, project)
 
     def cond(c):
         return ~c[-2]
