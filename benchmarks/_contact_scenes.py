@@ -69,13 +69,17 @@ def ring_particles(sc: RingScene):
     return x[keep], vol[keep]
 
 
-def build_ring(sc: RingScene, thickness: float, dtype=jnp.float32, max_speed: float = 2.0):
-    """(model, state0, collider, cstate0) of the ring scene."""
+def build_ring(sc: RingScene, thickness: float, dtype=jnp.float32, max_speed: float = 2.0, particle_shards=None):
+    """(model, state0, collider, cstate0) of the ring scene.
+
+    ``particle_shards``: None for ``mpm.make_model``'s default (the CPU devices
+    for scenes of >= 2,048 particles per device; contact runs sharded too).
+    """
     x, vol = ring_particles(sc)
     model = mpm.make_model(
         dim=2, n_grid=sc.n_grid, dt=sc.dt, materials=[dict(kind="liquid", E=sc.E, nu=sc.nu, rho=sc.rho)],
         particle_x=x, particle_vol=vol, dtype=dtype, cfl_limit=0.3,
-        particle_v=np.tile([max_speed, 0.0], (len(x), 1)),
+        particle_v=np.tile([max_speed, 0.0], (len(x), 1)), particle_shards=particle_shards,
     )
     state = mpm.init_state(model, x)
     col = ring_collider(sc, thickness)
@@ -106,7 +110,7 @@ def make_runner(model, sc: RingScene, config: contact.ContactConfig, n_frames: i
 
         def sub(carry, _):
             s, c = carry
-            s, _, aux = contact.step(model, s, (collider,), (c,), config)
+            s, _, aux = contact.step_with_info(model, s, (collider,), (c,), config)
             eq = (aux["eq4_before"], aux["eq4_after"]) if diag else (jnp.zeros(()), jnp.zeros(()))
             return (s, sdf.advance(c, model.dt)), eq
 

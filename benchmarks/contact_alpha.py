@@ -65,7 +65,7 @@ def collect_states(sc, n_states, chunk):
 
 
 def one_step_decrease(model, col, states, config):
-    f = jax.jit(lambda s, c, cfg: contact.step(model, s, (col,), (c,), cfg)[2])
+    f = jax.jit(lambda s, c, cfg: contact.step_with_info(model, s, (col,), (c,), cfg)[2])
     ratios, before, after = [], 0.0, 0.0
     for s, c in states:
         aux = f(s, c, config)

@@ -57,7 +57,7 @@ def downhill_velocity(model, st, col, cs, downhill, config, n_steps):
     e = jnp.asarray(downhill, st.x.dtype)
 
     def sub(s, _):
-        s, _, _ = contact.step(model, s, (col,), (cs,), config)
+        s, _ = contact.step(model, s, (col,), (cs,), config)
         return s, jnp.sum(m[:, None] * s.v * e) / jnp.sum(m)
 
     return jax.jit(lambda s: jax.lax.scan(sub, s, None, length=n_steps)[1])(st)

@@ -76,7 +76,7 @@ def make_drop(model, col, cs, config, n_steps):
 
     def run(state):
         def sub(s, _):
-            s, _, _ = contact.step(model, s, (col,), (cs,), config)
+            s, _ = contact.step(model, s, (col,), (cs,), config)
             vy = jnp.sum(m * s.v[:, 1]) / M
             e = 0.5 * jnp.sum(m * jnp.sum(s.v**2, -1)) + g * jnp.sum(m * (s.x[:, 1] - PLANE_Y))
             touch = jnp.min(s.x[:, 1]) - PLANE_Y < col.d_hat

@@ -24,6 +24,12 @@ outward speed relative to the wall of particles in the contact band, over all
 frames except the 3 after each reversal (``_contact_scenes.rebound_speed``);
 a run "rebounds" when it exceeds REBOUND_FACTOR x v.
 
+Sharding: the model takes ``mpm.make_model``'s default ``particle_shards`` (two
+shards on a 2-device CPU for 14,300 particles: ``contact.step`` runs its particle
+stages sharded); ``--particle-shards 1`` runs on one device.  In float32 the two
+differ by summation-order round-off, which the shaken liquid amplifies (the
+quick scene: a few particles' counts after 100 frames).
+
 Timing: every run's wall time, and forecast vs grid on the claim scene timed
 A/B interleaved in this process (best of ``--repeat``, wall and process CPU
 time, with the load average).
@@ -142,6 +148,8 @@ def main():
     ap.add_argument("--per-cell", type=int, default=3)
     ap.add_argument("--tag", default="", help="suffix of the result files")
     ap.add_argument("--models", nargs="+", default=None, help="subset of grid, particle, forecast")
+    ap.add_argument("--particle-shards", type=int, default=None,
+                    help="mpm particle shards (default: make_model's choice; 1 = one device)")
     args = ap.parse_args()
     if args.quick:
         args.frames, args.speeds, args.claim_speed, args.per_cell = 100, [2.0], 2.0, 2
@@ -153,7 +161,7 @@ def main():
     name = "contact_table2" + ("_quick" if args.quick else "") + (f"_{args.tag}" if args.tag else "")
     print(f"load {os.getloadavg()}")
 
-    model, state, _, cs = build_ring(sc, THICKNESSES[0], max_speed=max(args.speeds))
+    model, state, _, cs = build_ring(sc, THICKNESSES[0], max_speed=max(args.speeds), particle_shards=args.particle_shards)
     print(f"{model.n_particles} particles, dx = {sc.dx:.5f}, dt = {sc.dt}, {sc.substeps} substeps/frame, "
           f"CFL (c + v) dt/dx = {cfl(sc, max(args.speeds)):.3f}")
     cfgs = configs(*args.k)
@@ -214,7 +222,7 @@ def scene_record(args, sc, model, sweep_frames):
                  E=sc.E, nu=sc.nu, rho=sc.rho, dt=sc.dt, substeps=sc.substeps, frames=args.frames,
                  sweep_frames=sweep_frames, amplitude=AMPLITUDE, friction=sc.friction, cfl=cfl(sc, max(args.speeds)),
                  stiffness_convention="per unit mass: f = -k m_p (d - d_hat) n [1/s^2]", k=args.k,
-                rebound_factor=REBOUND_FACTOR, dtype="float32")
+                rebound_factor=REBOUND_FACTOR, dtype="float32", particle_shards=model.particle_shards)
 
 
 if __name__ == "__main__":

@@ -2,8 +2,8 @@
 
 Scene: an elastic (fixed-corotated, polar path) cube of ~10k particles falling onto
 the floor of a 32^3 grid in 3D, float32; loss = sum of the final positions and
-velocities squared; ``jax.grad`` w.r.t. the initial velocities and Young's
-modulus through ``mpm.rollout(..., checkpoint=policy)`` of 2,000 substeps.
+velocities squared; ``jax.grad`` w.r.t. the initial velocities and the material parameters (``mpm.Params.materials``) through
+``mpm.rollout(..., checkpoint=policy)`` of 2,000 substeps.
 
 Each policy runs in its own subprocess (so one policy's buffers never count
 towards another's) which records
@@ -63,6 +63,8 @@ def _parse_policy(p: str):
 
 def child(policy, n_steps: int, n_particles: int, n_grid: int, max_run_gib: float) -> dict:
     """Runs in the subprocess: compile (and run) one policy, return figures."""
+    from benchmarks import _common  # noqa: F401  (softmac_jax.configure_cpu(), before JAX starts)
+
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -80,14 +82,14 @@ def child(policy, n_steps: int, n_particles: int, n_grid: int, max_run_gib: floa
     v0 = jnp.zeros(x.shape, jnp.float32).at[:, 1].set(-1.0)
     x0 = jnp.asarray(x, jnp.float32)
 
-    def loss(v0, params):
-        mdl = mpm.apply_params(model, params)
+    def loss(v0, materials):
+        mdl = mpm.apply_params(model, mpm.get_params(model).replace(materials=materials))
         s = mpm.rollout(mdl, mpm.init_state(mdl, x0, v0), n_steps=n_steps, checkpoint=policy)[0]
         return jnp.sum(s.x**2) + jnp.sum(s.v**2)
 
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
     t0 = time.perf_counter()
-    compiled = grad.lower(v0, model.params).compile()
+    compiled = grad.lower(v0, model.materials).compile()
     compile_s = time.perf_counter() - t0
     ma = compiled.memory_analysis()
     mem = {}
@@ -106,7 +108,7 @@ def child(policy, n_steps: int, n_particles: int, n_grid: int, max_run_gib: floa
         out.update(ran=False, note=f"not run: XLA temp buffers exceed --max-run-gib={max_run_gib}")
         return out
     t0 = time.perf_counter()
-    g = compiled(v0, model.params)
+    g = compiled(v0, model.materials)
     jax.block_until_ready(g)
     run_s = time.perf_counter() - t0
     finite = bool(all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree.leaves(g)))

@@ -9,8 +9,8 @@ falling under gravity in [0, 1]^d with slip walls 3 nodes thick, dt = 1e-4 s:
 * ``2d_128``: 128^2 grid, 122^2 = 14,884 particles.
 
 Models take ``mpm.make_model``'s default ``particle_shards`` (the particles split
-over the CPU devices ``import softmac_jax`` creates, for scenes of >= 2,048
-particles per device); the ``window/unsharded`` and ``scatter/unsharded`` rows
+over the CPU devices that ``softmac_jax.configure_cpu()``, called by ``_common``,
+asks for, for scenes of >= 2,048 particles per device); the ``window/unsharded`` and ``scatter/unsharded`` rows
 run the same model on one device (the latter is the plain formulation as one
 would write it).  For every P2G formulation (``Model.p2g_mode``: window,
 scatter, segment_sum, fused, gather) it

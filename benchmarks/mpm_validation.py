@@ -14,7 +14,7 @@ resolutions and writes ``benchmarks/results/mpm_validation.json`` plus PNGs:
   (2005) and Lajeunesse et al. (2005) fits, resolution study, deposits.
 
 Usage: ``python benchmarks/mpm_validation.py [--quick]`` from the repo root
-(--quick: the test resolutions only, a smoke run).
+(--quick: the test resolutions only, a smoke run; its files end in ``_quick``).
 """
 
 from __future__ import annotations
@@ -127,7 +127,7 @@ def run_sand(quick):
     return res, rows
 
 
-def plot_all(bar, hydro, dam_sq, dam_mm, sand):
+def plot_all(bar, hydro, dam_sq, dam_mm, sand, suffix=""):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -156,7 +156,7 @@ def plot_all(bar, hydro, dam_sq, dam_mm, sand):
     ax[1].set_ylabel("left-quarter mean displacement [mm]")
     ax[1].set_title(f"{r['n_cells']} cells")
     fig.tight_layout()
-    paths.append(RESULTS / "mpm_validation_bar.png")
+    paths.append(RESULTS / f"mpm_validation_bar{suffix}.png")
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
 
@@ -180,7 +180,7 @@ def plot_all(bar, hydro, dam_sq, dam_mm, sand):
     ax[1].set_ylabel("max particle speed [m/s]")
     ax[1].legend(fontsize=8)
     fig.tight_layout()
-    paths.append(RESULTS / "mpm_validation_hydrostatic.png")
+    paths.append(RESULTS / f"mpm_validation_hydrostatic{suffix}.png")
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
 
@@ -209,7 +209,7 @@ def plot_all(bar, hydro, dam_sq, dam_mm, sand):
         ax[1].set_title("dam break, n^2 = 2 column vs Martin & Moyce (1952)")
         ax[1].legend(fontsize=7)
     fig.tight_layout()
-    paths.append(RESULTS / "mpm_validation_dam_break.png")
+    paths.append(RESULTS / f"mpm_validation_dam_break{suffix}.png")
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
 
@@ -243,7 +243,7 @@ def plot_all(bar, hydro, dam_sq, dam_mm, sand):
     ax[1].set_title("final deposits")
     ax[1].legend(fontsize=6)
     fig.tight_layout()
-    paths.append(RESULTS / "mpm_validation_sand.png")
+    paths.append(RESULTS / f"mpm_validation_sand{suffix}.png")
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
     for p in paths:
@@ -259,7 +259,7 @@ def main(argv=None):
     hydro, hydro_rows = run_hydro(args.quick)
     dam_sq, dam_mm, dam_rows = run_dam(args.quick)
     sand, sand_rows = run_sand(args.quick)
-    plot_all(bar, hydro, dam_sq, dam_mm, sand)
+    plot_all(bar, hydro, dam_sq, dam_mm, sand, "_quick" if args.quick else "")
 
     def slim(r):
         out = {}
