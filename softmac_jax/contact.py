@@ -70,13 +70,19 @@ and ``softness`` leaves and ``replace``, and two methods (a third optional)::
 
     collider.contact_query(cstate, x) -> ContactQuery
     collider.contact_reaction(cstate, query, force) -> reaction (any pytree)
-    collider.contact_forecast_query(cstate, query, x_star) -> ContactQuery
+    collider.contact_forecast_query(cstate, query, x_star) -> ContactQuery       (optional)
+    collider.contact_query_particles(cstate, x, index) -> ContactQuery          (optional)
 
 The last is the FORECAST model's "would the advected particle penetrate" test
 at x* = x + v dt, given the query at the particles' positions x (a traced
 collider such as a cloth needs where the particle started); without it,
-``contact_query(cstate, x_star)`` is used.  ``query.x`` are the points the
-forces of ``contact_reaction`` act at ((n, d) forces on the collider [N]).
+``contact_query(cstate, x_star)`` is used.  ``contact_query_particles``, if
+present, serves the queries at particles: ``index`` (m,) int32 are the global
+indices of the queried particles (a band buffer's subset, or one shard's
+particles under ``particle_shards``), so that a collider with per-particle state
+can look it up; ``contact_query`` then only serves the grid nodes.
+``query.x`` are the points the forces of ``contact_reaction`` act at ((n, d)
+forces on the collider [N]).
 
 Sharding: with ``model.particle_shards`` = k > 1 the particle stages run on
 n/k particles per device through ``mpm.map_particle_shards`` (grid quantities
@@ -286,8 +292,12 @@ class RigidInterface:
     """The collider protocol of a rigid ``sdf.Collider`` posed by ``sdf.ColliderState``."""
 
     @staticmethod
-    def query(collider, cstate, x: jax.Array) -> ContactQuery:
-        """Signed distance, normal and body-point velocity v + w x (x - p) at x (n, d)."""
+    def query(collider, cstate, x: jax.Array, index: Optional[jax.Array] = None) -> ContactQuery:
+        """Signed distance, normal and body-point velocity v + w x (x - p) at x (n, d).
+
+        ``index``: (n,) global particle indices of the points, None for grid
+        nodes (unused by a rigid collider).
+        """
         d, n = sdf.collider_sdf(collider, cstate, x)
         return ContactQuery(x=x, distance=d, normal=n, velocity=sdf.point_velocity(cstate, x))
 
@@ -309,7 +319,10 @@ class _MethodInterface:
     """The protocol of a collider that implements it as methods."""
 
     @staticmethod
-    def query(collider, cstate, x):
+    def query(collider, cstate, x, index=None):
+        qp = getattr(collider, "contact_query_particles", None)
+        if index is not None and callable(qp):
+            return qp(cstate, x, index)
         return collider.contact_query(cstate, x)
 
     @staticmethod
@@ -339,8 +352,8 @@ def collider_interface(collider):
                     "contact_query / contact_reaction")
 
 
-def _query(col, cs, x) -> ContactQuery:
-    return collider_interface(col).query(col, cs, x)
+def _query(col, cs, x, index=None) -> ContactQuery:
+    return collider_interface(col).query(col, cs, x, index)
 
 
 def _reaction(col, cs, query, force):
@@ -444,7 +457,7 @@ def _grid_contact(model: mpm.Model, colliders, cstates, v, mass):
     return v, tuple(reactions)
 
 
-def _particle_impulse(model: mpm.Model, state: mpm.State, colliders, cstates, config: ContactConfig):
+def _particle_impulse(model: mpm.Model, state: mpm.State, colliders, cstates, config: ContactConfig, index):
     """PARTICLE model: penalty impulses (n, d) [N s] and this shard's reactions."""
     x, v = state.x, state.v
     m = mpm.particle_mass(model)
@@ -453,7 +466,7 @@ def _particle_impulse(model: mpm.Model, state: mpm.State, colliders, cstates, co
     total = jnp.zeros_like(x)
     reactions = []
     for col, cs in zip(colliders, cstates):
-        q = _query(col, cs, x)
+        q = _query(col, cs, x, index)
         d, n, vc = q.distance, q.normal, q.velocity
         c = d - jnp.asarray(col.d_hat, x.dtype)
         active = c < 0
@@ -475,11 +488,12 @@ def _particle_impulse(model: mpm.Model, state: mpm.State, colliders, cstates, co
 # ---------------------------------------------------------------------------
 
 
-def _particle_targets(model: mpm.Model, x, v_init, colliders, cstates, bands=None):
+def _particle_targets(model: mpm.Model, x, v_init, colliders, cstates, index, bands=None):
     """BC_p of the forecast model: target velocities and per-collider changes.
 
     Args:
       x, v_init: (n, d) start-of-step positions [m] and forecast velocities [m/s].
+      index: (n,) global particle indices of the rows of x.
       bands: optional list of (n,) bool per collider, the band test d <= d_hat
         (computed here when omitted).
     Returns (v_tgt (n, d), changes: list of (n, d) per collider, queries at x).
@@ -488,7 +502,7 @@ def _particle_targets(model: mpm.Model, x, v_init, colliders, cstates, bands=Non
     changes, queries = [], []
     dt = model.dt
     for c, (col, cs) in enumerate(zip(colliders, cstates)):
-        q = _query(col, cs, x)
+        q = _query(col, cs, x, index)
         d, n, vc = q.distance, q.normal, q.velocity
         inband = d <= jnp.asarray(col.d_hat, x.dtype) if bands is None else bands[c]
         v_rel = v - vc
@@ -531,25 +545,25 @@ def _node_reaction(model, col, cs, mass, delta):
     return _reaction(col, cs, _query(col, cs, xg), -mass[:, None] * delta / model.dt)
 
 
-def _band_queries(colliders, cstates, x):
+def _band_queries(colliders, cstates, x, index):
     """Per-collider queries at x, band tests d <= d_hat (n,) and distances (n_col, n)."""
-    queries = [_query(col, cs, x) for col, cs in zip(colliders, cstates)]
+    queries = [_query(col, cs, x, index) for col, cs in zip(colliders, cstates)]
     bands = [q.distance <= jnp.asarray(col.d_hat, x.dtype) for col, q in zip(colliders, queries)]
     return queries, bands, jnp.stack([q.distance for q in queries])
 
 
-def _one_step_full(model, state, st, v_hat, colliders, cstates, config):
+def _one_step_full(model, state, st, v_hat, colliders, cstates, config, index):
     """This shard's part of one descent step on every particle: the residual
     scatter W (m r) (or W r), eq. 4 before, and what the reactions need."""
     x = state.x
     v_init = interpolate(model, st, v_hat)
-    v_tgt, changes, queries = _particle_targets(model, x, v_init, colliders, cstates)
+    v_tgt, changes, queries = _particle_targets(model, x, v_init, colliders, cstates, index)
     r = v_init - v_tgt  # zero outside the bands
     m_p = mpm.particle_mass(model)[:, None]
     return _one_step_out(model, config, colliders, cstates, st, x, r, m_p, queries, changes, lambda a: a)
 
 
-def _one_step_band(model, state, st, v_hat, colliders, cstates, config, bands, any_band, capacity):
+def _one_step_band(model, state, st, v_hat, colliders, cstates, config, index, bands, any_band, capacity):
     """``_one_step_full`` on the (at most ``capacity``) band particles only.
 
     The residual W^T v_hat - v_tgt of eq. 4 is zero outside the band, so only
@@ -565,7 +579,7 @@ def _one_step_band(model, state, st, v_hat, colliders, cstates, config, bands, a
     v_init = interpolate(model, sub, v_hat)
     # with one collider every buffered particle is in its band
     bb = [valid] if len(bands) == 1 else [b[idx] & valid for b in bands]
-    v_tgt, changes, queries = _particle_targets(model, xb, v_init, colliders, cstates, bands=bb)
+    v_tgt, changes, queries = _particle_targets(model, xb, v_init, colliders, cstates, index[idx], bands=bb)
     r = jnp.where(valid[:, None], v_init - v_tgt, 0.0)
     m_b = mpm.particle_mass(model)[idx][:, None]
 
@@ -608,13 +622,14 @@ def _forecast_one_step(model, state, st, v_hat, mass, colliders, cstates, config
     x = state.x
     n = x.shape[0]
     need_queries = config.band_capacity > 0 or len(colliders) > 1
-    queries, bands, dists = _band_queries(colliders, cstates, x) if need_queries else (None, None, None)
-    full = functools.partial(_one_step_full, model, state, st, v_hat, colliders, cstates, config)
+    index = shards.particle_index(n)
+    queries, bands, dists = _band_queries(colliders, cstates, x, index) if need_queries else (None, None, None)
+    full = functools.partial(_one_step_full, model, state, st, v_hat, colliders, cstates, config, index)
     if config.band_capacity > 0:
         sizes = band_buffer_sizes(n, config.band_capacity)
         any_band = jnp.any(jnp.stack(bands), 0)
         branches = [functools.partial(_one_step_band, model, state, st, v_hat, colliders, cstates, config,
-                                      bands, any_band, size) for size in sizes]
+                                      index, bands, any_band, size) for size in sizes]
         if sizes[-1] < n:
             branches.append(full)
         if len(branches) == 1:
@@ -692,7 +707,7 @@ def _forecast_iterative(model, state, st, v_hat, mass, colliders, cstates, confi
     """FORECAST with several descent steps or CG, on every particle."""
     x = state.x
     v_init = interpolate(model, st, v_hat)
-    v_tgt, changes, queries = _particle_targets(model, x, v_init, colliders, cstates)
+    v_tgt, changes, queries = _particle_targets(model, x, v_init, colliders, cstates, shards.particle_index(x.shape[0]))
     v = _correct(model, st, v_hat, v_init, v_tgt, mass, config, shards)
     delta = v - v_hat
     aux = {}
@@ -761,7 +776,8 @@ def _step_local(model, state, action, f_ext, colliders, cstates, config, *, shar
     impulse = mpm.external_impulse(model, state, action, f_ext)
     aux = {}
     if kind == ContactModel.PARTICLE:
-        J, reactions = _particle_impulse(model, state, colliders, cstates, config)
+        J, reactions = _particle_impulse(model, state, colliders, cstates, config,
+                                         shards.particle_index(state.x.shape[0]))
         reactions = shards.psum(reactions)
         impulse = J if impulse is None else impulse + J
     grid = shards.psum(mpm.p2g(model, state, st, tau, impulse))

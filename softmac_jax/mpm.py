@@ -1062,6 +1062,13 @@ class ParticleShards:
         """Sum a pytree over the shards (the identity when k = 1)."""
         return tree if self.k == 1 else jax.lax.psum(tree, self.axis_name)
 
+    def particle_index(self, n_local: int) -> jax.Array:
+        """(n_local,) int32 global indices of this shard's particles (shards are contiguous)."""
+        local = jnp.arange(n_local, dtype=jnp.int32)
+        if self.k == 1:
+            return local
+        return local + jax.lax.axis_index(self.axis_name).astype(jnp.int32) * n_local
+
 
 def mean_particle_mass(model: Model, shards: Optional[ParticleShards] = None) -> jax.Array:
     """() mean particle mass [kg] over all particles (over every shard inside

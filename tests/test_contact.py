@@ -472,6 +472,50 @@ def test_protocol_collider_gives_the_rigid_result(kind):
         contact.step(model, s, (object(),), css[1:], cfg)
 
 
+@pytree_dataclass
+class _IndexedCollider:
+    """A rigid shape whose particle queries look the points up by their global
+    particle index in a table (as a collider with per-particle state does)."""
+
+    shape: object
+    table: jax.Array  # (n_particles, d) the particle positions at the start of the substep
+    friction: jax.Array
+    d_hat: jax.Array
+    softness: jax.Array
+
+    def _rigid(self):
+        return sdf.Collider(self.shape, self.friction, self.d_hat, self.softness)
+
+    def contact_query(self, cstate, x):
+        return contact.RigidInterface.query(self._rigid(), cstate, x)
+
+    def contact_query_particles(self, cstate, x, index):
+        return contact.RigidInterface.query(self._rigid(), cstate, self.table[index])
+
+    def contact_reaction(self, cstate, query, force):
+        return contact.RigidInterface.reaction(self._rigid(), cstate, query, force)
+
+
+@pytest.mark.parametrize("kind", ["particle", "forecast"])
+@pytest.mark.parametrize("shards", [1, 2])
+def test_particle_queries_get_global_indices(kind, shards):
+    """contact_query_particles receives the global indices of the queried
+    particles (the band buffer's subset; one shard's particles when sharded):
+    looking the positions up by index gives the rigid result."""
+    if shards > len(jax.local_devices()):
+        pytest.skip("needs 2 local devices")
+    model, s, cols, css = _momentum_scene()
+    model = model.replace(particle_shards=shards)
+    rigid = cols[1]
+    mine = _IndexedCollider(rigid.shape, s.x, rigid.friction, rigid.d_hat, rigid.softness)
+    cfg = contact.ContactConfig.create(kind, stiffness=5e4, band_capacity=0.5)
+    s_r, (w_r,), _ = _step(model, s, (rigid,), css[1:], cfg)
+    s_m, (w_m,), _ = _step(model, s, (mine,), css[1:], cfg)
+    np.testing.assert_array_equal(np.asarray(s_m.v), np.asarray(s_r.v))
+    np.testing.assert_array_equal(np.asarray(w_m), np.asarray(w_r))
+    assert float(jnp.linalg.norm(w_r)) > 0
+
+
 # ---------------------------------------------------------------------------
 # no colliders: no contact code
 # ---------------------------------------------------------------------------
