@@ -969,6 +969,19 @@ def query_forecast(model: TraceModel, state: TraceState, cloth_x, cloth_v, x, x_
     return query_faces(model, cloth_x, cloth_v, xn, face, z ^ flip.astype(jnp.int8))
 
 
+def nearest_faces(model: TraceModel, state: TraceState, cloth_x, p):
+    """Nearest face within ``search_radius`` of arbitrary points p (m, 3), untraced.
+
+    Uses the face grid of the last update (built on ``cloth_x``); -1 where no face is
+    within reach.  For query points that carry no penetration state (e.g. grid
+    nodes); no gradient (discrete).
+    """
+    X = jax.lax.stop_gradient(cloth_x)
+    face, _ = _nearest(model, state.bins, state.origin, _face_vertices(model, X),
+                       jax.lax.stop_gradient(p))
+    return face
+
+
 def spread(model: TraceModel, face, weights, force):
     """Per-particle forces at the contact points -> per-vertex forces (n_vertices, 3).
 
