@@ -1,28 +1,64 @@
 """The coupled system F(s, a): MPM soft bodies, articulated rigid bodies, cloth.
 
-One coupled step (SoftMAC eqs. 7–8) of length ``K · mpm.dt``:
+One coupled step (SoftMAC eqs. 7–8) of length ``K · mpm.dt``::
 
-1. the manipulators' collider states are read from their current states (the
-   rigid links' collision geoms; static colliders keep theirs);
-2. ``K`` MPM substeps with contact (``contact.step``), the manipulators acting as
-   moving boundaries; their reactions are averaged over the substeps;
-3. each articulated system takes one ``articulated.step`` with its action and the
-   averaged reactions (moved to its links' COMs), each cloth one ``cloth.step``.
+    s_M', F = F'_M(s_M, s_D)          K MPM substeps, manipulators as moving boundaries
+    s_D'    = F'_D(s_D, a_D, F)       one articulated / cloth step with that load
+
+1. the manipulators' collider states are read from their current states (every
+   rigid link's collision geoms; static colliders keep theirs);
+2. ``K`` MPM substeps with contact (``contact.step``); the reactions of the
+   colliders are **averaged over the K substeps** (the mean force and the mean
+   torque, each about the collider's reference point);
+3. each articulated system takes one ``articulated.step`` with its action, the
+   user's wrench and the averaged reactions moved to its links' centres of mass
+   (``articulated.geom_wrenches_to_f_ext``); each cloth one ``cloth.step``.
 
 Within the K substeps the manipulators are either held at their start-of-step pose
 (``pose_mode="hold"``, what the SoftMAC reference code does) or advanced
-kinematically from their start-of-step velocities (``pose_mode="advance"``).
+kinematically from their start-of-step velocities (``pose_mode="advance"``,
+``sdf.advance``: p += v dt, q = exp(ω dt) ⊗ q).  The collider velocities are the
+start-of-step ones in both modes, and every substep's torque is taken about the
+collider's start-of-step reference point (the point
+``articulated.geom_wrenches_to_f_ext`` expects): with the semi-implicit rigid step,
+linear momentum and angular momentum about any fixed axis then balance exactly
+between particles and bodies in both modes.
 
 ``jax.vjp`` / ``jax.grad`` of :func:`rollout` give the coupled gradients of eqs.
-9–11: there is no hand-written chain rule between the engines.
+9–11: there is no hand-written chain rule between the engines, no gradient
+scaling, and the torque is kept whole (the reference code applies one force at
+one point and drops the torque component parallel to it).
 
-What a scene does not have is skipped at trace time: no articulated system and no
-static collider means no contact pass (plain ``mpm.step``), no cloth means no cloth
-step.
+What a scene does not have is skipped at trace time (Python ``if`` on static
+structure): no articulated geom and no static collider means no contact pass
+(plain ``mpm.step`` substeps); no cloth means no cloth code; a single material is
+``mpm``'s own business.  Cloth is stepped without MPM contact for now; cloth
+colliders will join the collider tuple of :func:`colliders` (their reactions
+become the cloth's ``f_ext``).
 
-Shapes: ``SceneState.mpm`` is an ``mpm.State``; ``bodies[i]`` an
-``articulated.ArticulatedState``; ``cloths[j]`` a ``cloth.ClothState``.
-``SceneAction`` holds one entry per subsystem (see its docstring).
+Actions (:class:`SceneAction`, one entry per kind, None: none):
+
+* ``mpm``:     (n_groups, d) force [N] on every particle of each MPM control group,
+               applied in each of the K substeps (the soft grippers);
+* ``bodies``:  per articulated system, (n_u,) actuator controls (motor torques or
+               forces, servo targets);
+* ``wrench``:  per articulated system, (n_body, 6) world-frame wrench
+               [force N, torque N·m about each link's COM] (free-body actions);
+* ``cloths``:  per cloth, (n_attach, 3) attachment targets at t + dt [m].
+
+Piecewise-constant actions over segments are built by :func:`hold_actions`.
+
+Friction is single-sourced: a link geom's μ is ``ArticulatedParams.geom_friction``
+(from the MJCF or the builder), a static collider's is its ``sdf.Collider.friction``.
+The scene stores only the per-body contact threshold d̂ and softness β
+(:class:`BodyContact`); the contact model and its stiffness / α are the scene's one
+``contact.ContactConfig``.  :func:`get_params` / :func:`apply_params` cover every
+one of these numbers (:class:`SceneParams`).
+
+Torque reference points: contact reactions are about each collider's
+``ColliderState.position`` (a geom's world origin), ``SceneAction.wrench`` and
+``articulated.step``'s f_ext about each link's COM; the one conversion is
+``articulated.geom_wrenches_to_f_ext``.
 """
 
 from __future__ import annotations
@@ -37,7 +73,29 @@ from softmac_jax import articulated, cloth, contact, mpm, sdf
 from softmac_jax.scan import Policy, checkpointed_scan
 from softmac_jax.types import pytree_dataclass, static_field
 
+#: Manipulator poses within one coupled step (see the module docstring).
 POSE_MODES = ("hold", "advance")
+#: The default pose mode: the one closer to the K = 1 reference on the door and
+#: pour scenes (benchmarks/coupled.py; figures in docs/coupled.md).
+DEFAULT_POSE_MODE = "advance"
+
+
+# ---------------------------------------------------------------------------
+# Containers
+# ---------------------------------------------------------------------------
+
+
+@pytree_dataclass
+class BodyContact:
+    """Contact parameters of one articulated system's geoms against MPM.
+
+    Attributes:
+      d_hat:     () contact threshold d̂ [m]
+      softness:  () β [1/m] of the blend s = min(exp(−β d), 1)
+    """
+
+    d_hat: jax.Array
+    softness: jax.Array
 
 
 @pytree_dataclass
@@ -46,13 +104,13 @@ class Scene:
 
     Attributes:
       mpm:            mpm.Model (its dt is the MPM substep).
-      bodies:         tuple of articulated.ArticulatedModel (each with its geoms).
-      body_contact:   per body, (d_hat [m], softness β [1/m]) of its MPM–geom
-                      pairs (friction is each geom's ``params.geom_friction``).
+      bodies:         tuple of articulated.ArticulatedModel, each with its geoms.
+      body_contact:   tuple of :class:`BodyContact`, one per articulated system
+                      (friction: each geom's ``params.geom_friction``).
       statics:        tuple of sdf.Collider that never move.
       static_states:  tuple of sdf.ColliderState of the static colliders.
       cloths:         tuple of cloth.ClothModel.
-      contact:        contact.ContactConfig shared by every pair of the scene.
+      contact:        contact.ContactConfig of every MPM–collider pair.
       substeps:       static, MPM substeps K per coupled step.
       pose_mode:      static, "hold" or "advance" (see the module docstring).
     """
@@ -65,7 +123,7 @@ class Scene:
     cloths: tuple = ()
     contact: Any = None
     substeps: int = static_field(default=1)
-    pose_mode: str = static_field(default="hold")
+    pose_mode: str = static_field(default=DEFAULT_POSE_MODE)
 
     @property
     def dt(self):
@@ -74,6 +132,7 @@ class Scene:
 
     @property
     def has_contact(self) -> bool:
+        """Whether the MPM substeps run a contact pass (static structure)."""
         return bool(self.statics) or any(b.n_geom for b in self.bodies)
 
 
@@ -94,21 +153,42 @@ class SceneState:
 
 @pytree_dataclass
 class SceneAction:
-    """Action of one coupled step; None entries mean "no action".
+    """Action of one coupled step (leading (T,) axis on every leaf in a rollout).
 
     Attributes:
-      mpm:     (n_groups, d) force on every particle of each MPM control group [N],
-               held over the K substeps (the soft grippers), or None.
+      mpm:     (n_groups, d) force [N] on every particle of each MPM control
+               group, applied in every substep, or None.
       bodies:  tuple, per articulated system: (n_u,) actuator controls or None.
       wrench:  tuple, per articulated system: (n_body, 6) world-frame wrench
-               [force N, torque N·m about each link's COM] applied by the user
-               (free-body wrench actions), or None.
+               [force N, torque N·m about each link's COM], or None.
       cloths:  tuple, per cloth: (n_attach, 3) attachment targets [m], or None.
+
+    Tuples may be shorter than the scene's systems (missing entries: None).
     """
 
     mpm: Optional[jax.Array] = None
     bodies: tuple = ()
     wrench: tuple = ()
+    cloths: tuple = ()
+
+
+@pytree_dataclass
+class SceneParams:
+    """Every differentiable parameter of a scene (arrays only).
+
+    Attributes:
+      mpm:           mpm.Params (materials, dt, gravity, particle volumes, wall friction).
+      bodies:        tuple of articulated.ArticulatedParams (incl. geom friction).
+      body_contact:  tuple of :class:`BodyContact` (d̂, β per articulated system).
+      contact:       contact.Params of the static colliders (friction, d̂, β per
+                     static collider) and the config (penalty stiffness, α).
+      cloths:        tuple of cloth.ClothParams.
+    """
+
+    mpm: Any
+    bodies: tuple = ()
+    body_contact: tuple = ()
+    contact: Any = None
     cloths: tuple = ()
 
 
@@ -120,33 +200,42 @@ class SceneAction:
 def colliders(scene: Scene) -> tuple:
     """Every collider of the scene, in contact order: statics, then each body's geoms."""
     out = tuple(scene.statics)
-    for model, (d_hat, softness) in zip(scene.bodies, scene.body_contact):
-        out = out + articulated.geom_colliders(model, d_hat, softness)
+    for model, bc in zip(scene.bodies, scene.body_contact):
+        out = out + articulated.geom_colliders(model, bc.d_hat, bc.softness)
     return out
 
 
-def collider_states(scene: Scene, state: SceneState) -> tuple:
-    """``sdf.ColliderState`` of every collider (order of :func:`colliders`) at ``state``."""
+def collider_states(scene: Scene, links: Sequence[articulated.LinkStates]) -> tuple:
+    """``sdf.ColliderState`` of every collider (order of :func:`colliders`).
+
+    Args:
+      links: per articulated system, its ``articulated.link_states``.
+    """
     out = tuple(scene.static_states)
-    for model, st in zip(scene.bodies, state.bodies):
-        out = out + tuple(articulated.geom_states(model, st))
+    for model, ls in zip(scene.bodies, links):
+        out = out + tuple(articulated.geom_states(model, ls))
     return out
+
+
+def _cloth_colliders(scene: Scene, cloth_states: Sequence) -> tuple:
+    """(colliders, states) of the cloths against MPM: none yet.
+
+    The plug for the cloth collider of the tracing work: one collider per cloth
+    appended after the rigid ones (the contact protocol's ``contact_query`` /
+    ``contact_reaction``), whose reaction, (n_vertices, 3) vertex forces [N], is
+    the cloth's ``f_ext`` (see :func:`_split_reactions`).
+    """
+    return (), ()
 
 
 def _split_reactions(scene: Scene, reactions: tuple):
-    """Per-body tuples of geom reactions from the flat reaction tuple."""
-    k = len(scene.statics)
-    per_body = []
+    """(per-body tuples of geom reactions, per-cloth f_ext or None) from the flat tuple."""
+    k, per_body = len(scene.statics), []
     for model in scene.bodies:
         per_body.append(tuple(reactions[k:k + model.n_geom]))
         k += model.n_geom
-    return per_body
-
-
-def _advance_moving(scene: Scene, cstates: tuple) -> tuple:
-    n_static = len(scene.statics)
-    dt = scene.mpm.dt
-    return cstates[:n_static] + tuple(sdf.advance(c, dt) for c in cstates[n_static:])
+    per_cloth = [reactions[k + j] if k + j < len(reactions) else None for j in range(len(scene.cloths))]
+    return per_body, per_cloth
 
 
 # ---------------------------------------------------------------------------
@@ -154,31 +243,39 @@ def _advance_moving(scene: Scene, cstates: tuple) -> tuple:
 # ---------------------------------------------------------------------------
 
 
-def _mpm_phase(scene: Scene, state: SceneState, action: SceneAction, remat: bool):
-    """K MPM substeps with contact; returns (mpm state, averaged reactions)."""
-    k = scene.substeps
-    if not scene.has_contact:
-        ms = mpm.rollout(scene.mpm, state.mpm, n_steps=k, actions=None if action.mpm is None else
-                         jnp.broadcast_to(action.mpm, (k,) + jnp.shape(action.mpm)))[0]
-        return ms, ()
-    cols = colliders(scene)
-    cst0 = collider_states(scene, state)
+def _mpm_only(scene: Scene, ms: mpm.State, force) -> mpm.State:
+    if scene.substeps == 1:
+        return mpm.step(scene.mpm, ms, force)
+    return jax.lax.fori_loop(0, scene.substeps, lambda _, s: mpm.step(scene.mpm, s, force), ms)
+
+
+def _mpm_phase(scene: Scene, state: SceneState, links, force, remat: bool):
+    """K MPM substeps with contact: (mpm state, reactions averaged over the substeps)."""
+    cloth_cols, cloth_cst = _cloth_colliders(scene, state.cloths)
+    cols, cst0 = colliders(scene) + cloth_cols, collider_states(scene, links) + cloth_cst
+    ms = state.mpm
+    n_static, n_rigid, dt = len(scene.statics), len(colliders(scene)), scene.mpm.dt
 
     def substep(carry, _):
         ms, cst, acc = carry
-        ms, reactions = contact.step(scene.mpm, ms, cols, cst, scene.contact, action.mpm)
-        acc = jax.tree.map(jnp.add, acc, tuple(reactions))
+        ms, reactions = contact.step(scene.mpm, ms, cols, cst, scene.contact, force)
+        reactions = tuple(reactions)
         if scene.pose_mode == "advance":
-            cst = _advance_moving(scene, cst)
+            # torque about the start-of-step reference point: tau_0 = tau_k + (p_k - p_0) x F
+            reactions = reactions[:n_static] + tuple(
+                r.at[3:].add(jnp.cross(c.position - c0.position, r[:3]))
+                for r, c, c0 in zip(reactions[n_static:n_rigid], cst[n_static:n_rigid], cst0[n_static:n_rigid])
+            ) + reactions[n_rigid:]
+            cst = cst[:n_static] + tuple(sdf.advance(c, dt) for c in cst[n_static:n_rigid]) + cst[n_rigid:]
+        acc = jax.tree.map(jnp.add, acc, reactions)
         return (ms, cst, acc), None
 
     if remat:
         substep = jax.checkpoint(substep)
-    zeros = jax.tree.map(jnp.zeros_like, jax.eval_shape(
-        lambda: tuple(contact.step(scene.mpm, state.mpm, cols, cst0, scene.contact, action.mpm)[1])))
-    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), zeros)
-    (ms, _, acc), _ = jax.lax.scan(substep, (state.mpm, cst0, zeros), None, length=k)
-    return ms, jax.tree.map(lambda a: a / k, acc)
+    shapes = jax.eval_shape(lambda: contact.step(scene.mpm, ms, cols, cst0, scene.contact, force)[1])
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tuple(shapes))
+    (ms, _, acc), _ = jax.lax.scan(substep, (ms, cst0, zeros), None, length=scene.substeps)
+    return ms, jax.tree.map(lambda a: a / scene.substeps, acc)
 
 
 def _entry(seq, i):
@@ -194,23 +291,56 @@ def step(scene: Scene, state: SceneState, action: Optional[SceneAction] = None, 
       state: SceneState at time t.
       action: SceneAction of this step (None: no action anywhere).
       remat_substeps: rematerialise each MPM substep in the backward pass (less
-        memory for large K).
+        memory for large K, one more forward pass).
     Returns:
       SceneState at t + K·dt_mpm.
+    Raises:
+      ValueError: an action of the wrong shape or for a system the scene lacks.
     """
     action = SceneAction() if action is None else action
-    ms, reactions = _mpm_phase(scene, state, action, remat_substeps)
-    per_body = _split_reactions(scene, reactions) if scene.has_contact else [()] * len(scene.bodies)
+    _check_action(scene, action)
+    links = tuple(articulated.link_states(m, s) for m, s in zip(scene.bodies, state.bodies))
+    if scene.has_contact:
+        ms, reactions = _mpm_phase(scene, state, links, action.mpm, remat_substeps)
+        per_body, per_cloth = _split_reactions(scene, reactions)
+    else:
+        ms = _mpm_only(scene, state.mpm, action.mpm)
+        per_body, per_cloth = [()] * len(scene.bodies), [None] * len(scene.cloths)
     bodies = []
     for i, (model, st) in enumerate(zip(scene.bodies, state.bodies)):
-        f_ext = articulated.geom_wrenches_to_f_ext(model, st, per_body[i]) if per_body[i] else None
+        f_ext = articulated.geom_wrenches_to_f_ext(model, links[i], per_body[i]) if per_body[i] else None
         w = _entry(action.wrench, i)
         if w is not None:
             f_ext = w if f_ext is None else f_ext + w
         bodies.append(articulated.step(model, st, _entry(action.bodies, i), f_ext))
-    cloths = [cloth.step(model, st, _entry(action.cloths, j))
-              for j, (model, st) in enumerate(zip(scene.cloths, state.cloths))]
-    return SceneState(mpm=ms, bodies=tuple(bodies), cloths=tuple(cloths))
+    cloths = tuple(cloth.step(model, st, _entry(action.cloths, j), per_cloth[j])
+                   for j, (model, st) in enumerate(zip(scene.cloths, state.cloths)))
+    return SceneState(mpm=ms, bodies=tuple(bodies), cloths=cloths)
+
+
+def _check_action(scene: Scene, action: SceneAction) -> None:
+    """Static shape checks of one step's action (clear errors at trace time)."""
+    if not isinstance(action, SceneAction):
+        raise TypeError(f"action: expected a SceneAction, got {type(action).__name__}")
+    for name, seq, n in (("bodies", action.bodies, len(scene.bodies)), ("wrench", action.wrench, len(scene.bodies)),
+                         ("cloths", action.cloths, len(scene.cloths))):
+        if len(seq) > n:
+            raise ValueError(f"action.{name}: {len(seq)} entries for {n} systems of the scene")
+    if action.mpm is not None:
+        if scene.mpm.n_groups == 0:
+            raise ValueError("action.mpm: the MPM model has no control groups (make_model n_groups=0)")
+        want = (scene.mpm.n_groups, scene.mpm.dim)
+        if jnp.shape(action.mpm) != want:
+            raise ValueError(f"action.mpm: expected shape {want} (n_groups, dim), got {jnp.shape(action.mpm)}")
+    for i, w in enumerate(action.wrench):
+        if w is not None and jnp.shape(w) != (scene.bodies[i].n_body, 6):
+            raise ValueError(f"action.wrench[{i}]: expected shape ({scene.bodies[i].n_body}, 6), got {jnp.shape(w)}")
+    for i, u in enumerate(action.bodies):
+        if u is not None and jnp.shape(u) != (scene.bodies[i].n_u,):
+            raise ValueError(f"action.bodies[{i}]: expected shape ({scene.bodies[i].n_u},) (n_u), got {jnp.shape(u)}")
+    for j, a in enumerate(action.cloths):
+        if a is not None and jnp.shape(a) != (scene.cloths[j].n_attach, 3):
+            raise ValueError(f"action.cloths[{j}]: expected shape ({scene.cloths[j].n_attach}, 3), got {jnp.shape(a)}")
 
 
 def rollout(scene: Scene, state: SceneState, actions: Optional[SceneAction] = None,
@@ -221,10 +351,14 @@ def rollout(scene: Scene, state: SceneState, actions: Optional[SceneAction] = No
       scene, state: as for :func:`step`.
       actions: SceneAction whose array leaves carry a leading (T,) axis, or None.
       n_steps: T (default: the leading axis of the actions).
-      checkpoint: "none", "step", an int K or "sqrt" (see ``scan``).
+      checkpoint: "none", "step", an int K or "sqrt" (see ``scan``); with any
+        policy but "none" and K > 1 substeps, each MPM substep is also
+        rematerialised.
       observe: optional ``f(state) -> pytree`` recorded after every step.
     Returns:
-      (final SceneState, stacked observations or None).
+      (final SceneState, observations stacked with a leading (T,) axis, or None).
+    Raises:
+      ValueError: neither actions nor n_steps, or leaves of different lengths.
     """
     leaves = jax.tree.leaves(actions)
     if n_steps is None:
@@ -232,15 +366,76 @@ def rollout(scene: Scene, state: SceneState, actions: Optional[SceneAction] = No
             raise ValueError("rollout: give n_steps or actions")
         n_steps = int(leaves[0].shape[0])
     for a in leaves:
-        if a.shape[0] != n_steps:
-            raise ValueError(f"actions: every leaf needs a leading axis of {n_steps}, got shape {a.shape}")
-    remat = checkpoint != "none"
+        if jnp.ndim(a) == 0 or a.shape[0] != n_steps:
+            raise ValueError(f"actions: every leaf needs a leading axis of {n_steps}, got shape {jnp.shape(a)}")
+    remat = checkpoint != "none" and scene.substeps > 1
 
     def body(s, a):
         s = step(scene, s, a, remat_substeps=remat)
         return s, (observe(s) if observe is not None else None)
 
     return checkpointed_scan(body, state, actions if leaves else None, n_steps, checkpoint)
+
+
+def hold_actions(segments: SceneAction, steps_per_segment: int) -> SceneAction:
+    """Piecewise-constant actions: each of S segment values held for ``steps_per_segment`` steps.
+
+    Args:
+      segments: SceneAction whose leaves have a leading (S,) axis (the
+        optimisation variables, e.g. the reference's 150 segments x 20 steps).
+      steps_per_segment: steps per segment (static).
+    Returns:
+      SceneAction with leading (S · steps_per_segment,) axes, for :func:`rollout`
+      (differentiable: the gradient of a segment is the sum over its steps).
+    """
+    n = int(steps_per_segment)
+    if n < 1:
+        raise ValueError(f"steps_per_segment: must be >= 1, got {steps_per_segment!r}")
+    return jax.tree.map(lambda a: jnp.repeat(a, n, axis=0), segments)
+
+
+# ---------------------------------------------------------------------------
+# Parameters
+# ---------------------------------------------------------------------------
+
+
+def get_params(scene: Scene) -> SceneParams:
+    """Every differentiable parameter of ``scene`` as one :class:`SceneParams`."""
+    return SceneParams(mpm=mpm.get_params(scene.mpm),
+                       bodies=tuple(articulated.get_params(b) for b in scene.bodies),
+                       body_contact=tuple(scene.body_contact),
+                       contact=contact.get_params(scene.statics, scene.contact),
+                       cloths=tuple(cloth.get_params(c) for c in scene.cloths))
+
+
+def apply_params(scene: Scene, params: SceneParams) -> Scene:
+    """``scene`` with the values of ``params`` (from :func:`get_params`).
+
+    Raises:
+      TypeError: ``params`` is not a SceneParams.  ValueError naming the field
+      whose count or shape does not match (through each engine's apply_params).
+    """
+    if not isinstance(params, SceneParams):
+        raise TypeError(f"params: expected scene.SceneParams (see scene.get_params), got {type(params).__name__}")
+    for name, got, want in (("bodies", params.bodies, scene.bodies), ("body_contact", params.body_contact, scene.bodies),
+                            ("cloths", params.cloths, scene.cloths)):
+        if len(got) != len(want):
+            raise ValueError(f"params.{name}: {len(got)} entries for {len(want)} systems")
+    contacts = []
+    for i, (new, old) in enumerate(zip(params.body_contact, scene.body_contact)):
+        vals = {}
+        for f in ("d_hat", "softness"):
+            v = jnp.asarray(getattr(new, f))
+            if v.shape != ():
+                raise ValueError(f"params.body_contact[{i}].{f}: expected shape (), got {v.shape}")
+            vals[f] = v.astype(jnp.asarray(getattr(old, f)).dtype)
+        contacts.append(BodyContact(**vals))
+    statics, config = contact.apply_params(scene.statics, scene.contact, params.contact)
+    return scene.replace(
+        mpm=mpm.apply_params(scene.mpm, params.mpm),
+        bodies=tuple(articulated.apply_params(b, p) for b, p in zip(scene.bodies, params.bodies)),
+        body_contact=tuple(contacts), statics=tuple(statics), contact=config,
+        cloths=tuple(cloth.apply_params(c, p) for c, p in zip(scene.cloths, params.cloths)))
 
 
 # ---------------------------------------------------------------------------
@@ -252,67 +447,117 @@ def _contact_config(c):
     if c is None:
         return contact.ContactConfig.create()
     if isinstance(c, str):
-        return contact.ContactConfig.create(c)
+        try:
+            return contact.ContactConfig.create(c)
+        except ValueError as e:
+            raise ValueError(f"contact_model: {e}") from None
     if isinstance(c, contact.ContactConfig):
         return c
-    raise ValueError(f"contact: expected a model name ('grid', 'particle', 'forecast') or a "
-                     f"ContactConfig, got {type(c).__name__}")
-
-
-def _domain(model: mpm.Model):
-    lo = np.asarray(model.origin, float)
-    return lo, lo + model.dx * (np.asarray(model.n_grid, float) - 1)
+    raise ValueError(f"contact_model: expected a model name ('grid', 'particle', 'forecast') or a "
+                     f"contact.ContactConfig, got {type(c).__name__}")
 
 
 def _check_dt(name: str, dt, mpm_dt: float, k: int):
     dt = float(dt)
     if abs(dt - k * mpm_dt) > 1e-6 * dt:
-        raise ValueError(f"{name}: its time step {dt:g} s must be substeps x mpm dt = {k} x {mpm_dt:g} s")
+        raise ValueError(f"{name}: its time step {dt:g} s must be substeps x mpm dt = {k} x {mpm_dt:g} s "
+                         f"= {k * mpm_dt:g} s")
+
+
+@jax.jit
+def _nearest_distances(cols: tuple, cstates: tuple, x: jax.Array) -> jax.Array:
+    """(n_col,) smallest signed distance of each collider over the points x (host-side check)."""
+    return jnp.stack([jnp.min(sdf.collider_sdf(c, cs, x)[0]) for c, cs in zip(cols, cstates)])
+
+
+_geom_states = jax.jit(articulated.geom_states)
+
+
+def _check_inside(what: Sequence[str], model: mpm.Model, cols: tuple, cstates: tuple):
+    """Every collider must come within one cell of some MPM node: else it never touches a particle."""
+    if not cols:
+        return
+    dmin = np.asarray(_nearest_distances(tuple(cols), tuple(cstates), mpm.node_position(model, model.dt.dtype)))
+    for name, d, cs in zip(what, dmin, cstates):
+        if not d <= model.dx:
+            lo = np.asarray(model.origin, float)
+            hi = lo + model.dx * (np.asarray(model.n_grid, float) - 1)
+            p = np.asarray(cs.position, float).round(4).tolist()
+            raise ValueError(f"{name}: lies outside the MPM domain [{lo.tolist()}, {hi.tolist()}] (reference point "
+                             f"{p}, nearest grid node {d:.4g} m away); check its pose and the y-up convention")
+
+
+def _body_contact(i: int, bc, dtype) -> BodyContact:
+    if isinstance(bc, BodyContact):
+        bc = dict(d_hat=bc.d_hat, softness=bc.softness)
+    if not isinstance(bc, dict):
+        raise ValueError(f"body_contact[{i}]: expected a dict (d_hat, softness) or BodyContact, got {type(bc).__name__}")
+    unknown = set(bc) - {"d_hat", "softness"}
+    if unknown:
+        raise ValueError(f"body_contact[{i}]: unknown keys {sorted(unknown)} (use d_hat, softness; friction is "
+                         f"each geom's own, ArticulatedParams.geom_friction)")
+    vals = dict(d_hat=bc.get("d_hat", sdf.DEFAULT_D_HAT), softness=bc.get("softness", sdf.DEFAULT_SOFTNESS))
+    for name, v in vals.items():
+        if not np.isfinite(float(v)) or float(v) < 0:
+            raise ValueError(f"body_contact[{i}].{name}: must be finite and >= 0, got {v!r}")
+    return BodyContact(**{k: jnp.asarray(v, dtype) for k, v in vals.items()})
 
 
 def build(mpm_model: mpm.Model, mpm_state: Optional[mpm.State] = None, *,
           bodies: Sequence = (), body_states: Sequence = (), body_contact: Sequence = (),
           statics: Sequence = (), static_states: Sequence = (),
           cloths: Sequence = (), cloth_states: Sequence = (),
-          contact_model=None, substeps: Optional[int] = None, pose_mode: str = "hold"):
+          contact_model=None, substeps: Optional[int] = None, pose_mode: str = DEFAULT_POSE_MODE):
     """Validate and assemble a coupled scene; returns ``(scene, initial SceneState)``.
 
     Args:
-      mpm_model: the MPM model (its ``dt`` is the substep).
-      mpm_state: initial MPM state (``mpm.init_state``).
-      bodies: articulated models (with their geoms).
+      mpm_model: the MPM model (its ``dt`` is the substep; ``mpm.make_model``
+        already checked the CFL bound of its fastest material).
+      mpm_state: initial MPM state (``mpm.init_state``); default: the model's
+        particles at rest is not known here, so it is required.
+      bodies: articulated models (with their geoms), 3D scenes only.
       body_states: their initial states (default ``articulated.init_state``).
       body_contact: per body, a dict with ``d_hat`` [m] and/or ``softness`` β
         [1/m] of its MPM–geom pairs (default ``sdf.DEFAULT_D_HAT``,
         ``sdf.DEFAULT_SOFTNESS``); friction is each geom's own
         (``params.geom_friction``, from the MJCF or the builder).
-      statics: ``sdf.Collider`` of static colliders; static_states: their poses.
+      statics: static colliders (``sdf.Collider``: shape, friction, d̂, β);
+        static_states: their ``sdf.ColliderState`` poses.
       cloths: cloth models; cloth_states: their initial states (default rest).
       contact_model: "grid", "particle", "forecast" or a ContactConfig (default
-        forecast).
-      substeps: MPM substeps per coupled step (default: the rigid/cloth time step
-        over the MPM one; 1 for an MPM-only scene).
-      pose_mode: "hold" or "advance".
+        forecast), one for every pair of the scene.
+      substeps: MPM substeps K per coupled step (default: the rigid/cloth time
+        step over the MPM one; 1 for an MPM-only scene).
+      pose_mode: "hold" or "advance" (default :data:`DEFAULT_POSE_MODE`).
     Raises:
       ValueError naming the offending argument: unknown contact model or pose
-      mode, a time step that is not ``substeps`` MPM substeps, a geom or static
-      collider outside the MPM domain, a cloth with no faces, mismatched counts.
+      mode; a body or cloth time step that is not ``substeps`` MPM substeps; a
+      geom or static collider that comes nowhere near the MPM domain; a cloth
+      with no faces; dtypes that differ from the MPM model's; mismatched counts
+      or shapes.  TypeError for a static collider contact cannot use.
     """
     if mpm_state is None:
         raise ValueError("mpm_state: give the initial MPM state (mpm.init_state)")
+    if jnp.shape(mpm_state.x) != (mpm_model.n_particles, mpm_model.dim):
+        raise ValueError(f"mpm_state.x: expected shape {(mpm_model.n_particles, mpm_model.dim)}, "
+                         f"got {jnp.shape(mpm_state.x)}")
     if pose_mode not in POSE_MODES:
         raise ValueError(f"pose_mode: expected one of {POSE_MODES}, got {pose_mode!r}")
     config = _contact_config(contact_model)
     bodies, cloths, statics = tuple(bodies), tuple(cloths), tuple(statics)
     if (bodies or cloths) and mpm_model.dim != 3:
         raise ValueError(f"mpm_model.dim: articulated bodies and cloths need a 3D MPM model, got {mpm_model.dim}D")
-    if len(static_states) != len(statics):
-        raise ValueError(f"static_states: {len(static_states)} states for {len(statics)} static colliders")
+    dtype = mpm_model.dt.dtype
+    for name, seq, get in (("bodies", bodies, lambda b: b.dtype), ("cloths", cloths, lambda c: c.dt.dtype)):
+        for i, x in enumerate(seq):
+            if get(x) != dtype:
+                raise ValueError(f"{name}[{i}]: dtype {get(x)} differs from the MPM model's {dtype} "
+                                 f"(e.g. articulated.cast(model, dtype))")
     mpm_dt = float(mpm_model.dt)
     if substeps is None:
         dts = [float(b.params.dt) for b in bodies] + [float(c.dt) for c in cloths]
         substeps = max(1, int(round(dts[0] / mpm_dt))) if dts else 1
-    if int(substeps) != substeps or substeps < 1:
+    if isinstance(substeps, bool) or int(substeps) != substeps or substeps < 1:
         raise ValueError(f"substeps: must be an integer >= 1, got {substeps!r}")
     substeps = int(substeps)
     for i, b in enumerate(bodies):
@@ -330,33 +575,23 @@ def build(mpm_model: mpm.Model, mpm_state: Optional[mpm.State] = None, *,
     body_contact = tuple(body_contact) or ({},) * len(bodies)
     if len(body_contact) != len(bodies):
         raise ValueError(f"body_contact: {len(body_contact)} entries for {len(bodies)} bodies")
-    pairs = []
-    for i, bc in enumerate(body_contact):
-        unknown = set(bc) - {"d_hat", "softness"}
-        if unknown:
-            raise ValueError(f"body_contact[{i}]: unknown keys {sorted(unknown)} (use d_hat, softness)")
-        d_hat, softness = bc.get("d_hat", sdf.DEFAULT_D_HAT), bc.get("softness", sdf.DEFAULT_SOFTNESS)
-        for name, v in (("d_hat", d_hat), ("softness", softness)):
-            if not np.isfinite(float(v)) or float(v) < 0:
-                raise ValueError(f"body_contact[{i}].{name}: must be finite and >= 0, got {v!r}")
-        dtype = bodies[i].dtype
-        pairs.append((jnp.asarray(d_hat, dtype), jnp.asarray(softness, dtype)))
-    lo, hi = _domain(mpm_model)
-    for i, (b, st) in enumerate(zip(bodies, body_states)):
-        for g, cs in enumerate(articulated.geom_states(b, st)):
-            if isinstance(b.geom_shape[g], sdf.HalfSpace):
-                continue
-            p = np.asarray(cs.position, float)
-            if np.any(p < lo) or np.any(p > hi):
-                raise ValueError(f"bodies[{i}]: geom {g} at {p.round(4).tolist()} lies outside the MPM "
-                                 f"domain [{lo.tolist()}, {hi.tolist()}]")
-    for s, cs in enumerate(static_states):
-        if isinstance(statics[s].shape, sdf.HalfSpace):
-            continue
-        p = np.asarray(cs.position, float)
-        if p.shape != lo.shape or np.any(p < lo) or np.any(p > hi):
-            raise ValueError(f"static_states[{s}]: collider at {p.tolist()} lies outside the MPM domain")
-    scene = Scene(mpm=mpm_model, bodies=bodies, body_contact=tuple(pairs), statics=statics,
+    pairs = tuple(_body_contact(i, bc, dtype) for i, bc in enumerate(body_contact))
+    if len(static_states) != len(statics):
+        raise ValueError(f"static_states: {len(static_states)} states for {len(statics)} static colliders")
+    for s, (col, cs) in enumerate(zip(statics, static_states)):
+        contact.collider_interface(col)
+        if not isinstance(cs, sdf.ColliderState) or cs.dim != mpm_model.dim:
+            raise ValueError(f"static_states[{s}]: expected a {mpm_model.dim}D sdf.ColliderState")
+    _check_inside([f"statics[{s}]" for s in range(len(statics))], mpm_model, statics, tuple(static_states))
+    for i, (b, st, bc) in enumerate(zip(bodies, body_states, pairs)):
+        names = [f"bodies[{i}] geom {g} {b.geom_names[g]!r} ({b.geom_type[g]})" for g in range(b.n_geom)]
+        if b.n_geom:
+            _check_inside(names, mpm_model, articulated.geom_colliders(b, bc.d_hat, bc.softness), _geom_states(b, st))
+    scene = Scene(mpm=mpm_model, bodies=bodies, body_contact=pairs, statics=statics,
                   static_states=tuple(static_states), cloths=cloths, contact=config,
                   substeps=substeps, pose_mode=pose_mode)
     return scene, SceneState(mpm=mpm_state, bodies=body_states, cloths=cloth_states)
+
+
+__all__ = ["POSE_MODES", "DEFAULT_POSE_MODE", "BodyContact", "Scene", "SceneState", "SceneAction", "SceneParams",
+           "colliders", "collider_states", "step", "rollout", "hold_actions", "get_params", "apply_params", "build"]
