@@ -316,9 +316,13 @@ def _box_sdf(h: jax.Array, x: jax.Array) -> tuple[jax.Array, jax.Array]:
     q = jnp.abs(x) - h
     qpos = jnp.maximum(q, 0.0)
     outside = jnp.any(q > 0, axis=-1)
-    qmax = jnp.max(q, axis=-1)
+    # max(q) written as a one-hot selection: same value, and its reverse mode is the
+    # selection's transpose (XLA:CPU miscompiled the gradient of the max reduction
+    # under jit for a rotated box, see docs/contact.md).
+    pick = jax.nn.one_hot(jnp.argmax(q, axis=-1), x.shape[-1], dtype=x.dtype)
+    qmax = jnp.sum(q * pick, axis=-1)
     d = jnp.where(outside, safe_norm(qpos), qmax)
-    n_in = jax.nn.one_hot(jnp.argmax(q, axis=-1), x.shape[-1], dtype=x.dtype) * sgn
+    n_in = pick * sgn
     n_out = sgn * safe_normalize(qpos)
     return d, jnp.where(outside[..., None], n_out, n_in)
 

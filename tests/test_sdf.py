@@ -701,3 +701,21 @@ def test_ellipsoid_validation():
     with pytest.raises(ValueError, match="len\\(radii\\)"):
         sdf.ellipsoid([0.1, 0.1, 0.1, 0.1])
     assert sdf.ellipsoid([1, 2, 3]).radii.dtype == jnp.zeros(()).dtype  # JAX's default float
+
+
+def test_rotated_box_position_gradient_under_jit_matches_fd():
+    """The box's inside distance max(q) once lost its reverse mode under jit on XLA:CPU
+    (a rotated box's position gradient came out wrong); jitted gradient vs central FD."""
+    shape = sdf.box(jnp.array([0.1, 0.05, 0.08]))
+    x = jnp.asarray(np.random.default_rng(0).uniform(-0.06, 0.06, (200, 3)))
+    w = jnp.arange(200.0)
+
+    def f(p, q):
+        d, _ = sdf.collider_sdf(shape, sdf.ColliderState.create(p, q), x)
+        return jnp.sum(w * d**2)
+
+    p0, q0 = jnp.array([0.01, 0.02, -0.01]), jnp.array([0.9, 0.2, 0.3, 0.1])
+    g = jax.jit(jax.grad(f))(p0, q0)
+    h = 1e-6
+    fd = np.array([(f(p0 + h * e, q0) - f(p0 - h * e, q0)) / (2 * h) for e in np.eye(3)])
+    np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-7, atol=0)
