@@ -1,0 +1,260 @@
+"""Two-way MPM-cloth contact (issue 13): Fig. 2b, forecast without tracing, Möbius, cost.
+
+Every scene is composed by hand from public functions: per cloth step, K MPM substeps
+of ``contact.step`` against the cloth collider (``cloth_collider``) with the tracing
+update after each (``cloth_collider.substep_update``), the vertex forces averaged over
+the substeps as ``cloth.step``'s f_ext, then ``cloth_collider.after_cloth_step``.
+
+* ``towel`` (Fig. 2b): a towel (``mesh.grid``) dragged down by its four corners
+  (cloth attachments) at constant speed onto a plasticine block (MPM PLASTIC).
+  Variants: forecast / particle model with tracing, and both without tracing
+  (unsigned distance, ``traced=False``).  Per frame: particles on the wrong side by the
+  tracing (z = 1) and, independently, particles above the towel's surface (the towel
+  as a height field over the x-z plane); the plasticine's height loss.  PNG of the
+  counts, one GIF per variant.
+* ``mobius``: a Möbius strip (``mesh.mobius``, laid horizontal) pressed down at
+  constant speed into a plasticine block (all vertices attached): crossed particles.
+* ``cost``: float32, the tortilla (``mesh.hex_disc(8, 0.125)``, 384 faces): one MPM
+  substep (``mpm.step``) vs one substep with contact against the cloth plus the tracing
+  update, and the per-cloth-step update amortised over K, at 1k / 10k / 100k particles
+  of which the same number (1k or 10k) lie near the cloth.
+
+Run from the repo root:  python benchmarks/cloth_contact.py [--quick] [--only towel,mobius,cost]
+Writes benchmarks/results/cloth_contact_{towel,mobius,cost}.json, cloth_contact_crossed.png and
+cloth_contact_<variant>.gif (not with --quick).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import softmac_jax  # noqa: E402
+
+softmac_jax.configure_cpu()  # before the first JAX computation
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from benchmarks._common import RESULTS, print_table, timeit, write_json  # noqa: E402
+from softmac_jax import cloth, cloth_collider, contact, mesh, mpm, render, tracing  # noqa: E402
+
+# ------------------------------------------------------------------------ the towel scene
+N_GRID = 32
+DT = 5e-4  # MPM substep [s]
+K = 4  # substeps per cloth step (cloth dt 2 ms, the reference's env dt)
+TOWEL_N = 12
+TOWEL_SIZE = 0.5
+TOWEL_Y = 0.28
+DRAG_SPEED = 0.5  # corners [m/s], downward
+BLOCK_LO, BLOCK_HI = (0.36, 0.1, 0.36), (0.64, 0.25, 0.64)
+PLASTICINE = dict(kind="plastic", E=3e4, nu=0.3, rho=1e3, yield_stress=3e3)
+D_HAT = 0.01
+SEARCH_RADIUS = 0.04
+STIFFNESS = 3e4  # penalty per unit mass [1/s^2] (particle model)
+
+
+def plasticine_block(lo, hi, gravity=(0.0, -9.8, 0.0)):
+    x, vol = mpm.sample_box(lo, hi, 1.0 / N_GRID, 2)
+    model = mpm.make_model(dim=3, n_grid=N_GRID, dt=DT, materials=[PLASTICINE], particle_x=x,
+                           particle_vol=vol, gravity=gravity, walls="slip", particle_shards=1)
+    return model, x
+
+
+def coupled_frame(model, cm, col, cfg):
+    """One cloth step of the coupled loop: K contact substeps, then the cloth step."""
+
+    def frame(s, cst, cs, action):
+        def sub(c, _):
+            s, cs, fsum = c
+            s_new, (f,) = contact.step(model, s, (col,), (cs,), cfg)
+            cs = cloth_collider.substep_update(col, cs, s.x, s_new.x, s_new.v)
+            return (s_new, cs, fsum + f), cloth_collider.crossed(cs)
+
+        (s, cs, fsum), cr = jax.lax.scan(sub, (s, cs, jnp.zeros_like(cst.x)), None, length=K)
+        cst = cloth.step(cm, cst, action, fsum / K)
+        cs = cloth_collider.after_cloth_step(col, cs, cst.x, cst.v, s.x)
+        return s, cst, cs, jnp.maximum(jnp.max(cr), cloth_collider.crossed(cs))
+
+    return jax.jit(frame)
+
+
+def above_surface(px, cx, faces, eps=1e-3):
+    """Particles above the cloth seen as a height field over x-z (the highest layer
+    whose projection contains the particle): the wrong side of a towel pressed down."""
+    t = cx[faces]  # (F, 3, 3)
+    a, b, c = t[:, 0][None], t[:, 1][None], t[:, 2][None]
+    p = px[:, None, :]
+    e0, e1, e2 = b - a, c - a, p - a
+    det = e0[..., 0] * e1[..., 2] - e0[..., 2] * e1[..., 0]
+    det = np.where(np.abs(det) < 1e-12, np.nan, det)
+    u = (e2[..., 0] * e1[..., 2] - e2[..., 2] * e1[..., 0]) / det
+    v = (e0[..., 0] * e2[..., 2] - e0[..., 2] * e2[..., 0]) / det
+    inside = (u >= 0) & (v >= 0) & (u + v <= 1)
+    y = a[..., 1] + u * e0[..., 1] + v * e1[..., 1]
+    ytop = np.max(np.where(inside, y, -np.inf), 1)
+    return int(np.sum(px[:, 1] > ytop + eps))
+
+
+def run_towel(kind, traced, n_frames, gif_every, out_gif=None):
+    model, x = plasticine_block(BLOCK_LO, BLOCK_HI)
+    m = mesh.grid(TOWEL_N, TOWEL_N, size=(TOWEL_SIZE, TOWEL_SIZE), plane="xz")
+    off = 0.5 - TOWEL_SIZE / 2
+    m = m.transformed(1.0, (off, TOWEL_Y, off))
+    corners = (0, TOWEL_N - 1, TOWEL_N * (TOWEL_N - 1), TOWEL_N * TOWEL_N - 1)
+    cm = cloth.make_model(m, k_stretch=80.0, k_bend=2e-3, density=0.3, damping=2.0, dt=K * DT, attach=corners)
+    tm = tracing.build(m, len(x), search_radius=SEARCH_RADIUS)
+    col = cloth_collider.create(tm, model, friction=0.5, d_hat=D_HAT, softness=200.0, traced=traced)
+    cfg = contact.ContactConfig.create(kind, band_capacity=0, stiffness=STIFFNESS)
+    s = mpm.init_state(model, jnp.asarray(x, jnp.float32))
+    cst = cloth.init_state(cm)
+    cs = cloth_collider.init_state(col, cst.x, cst.v, s.x, s.v)
+    frame = coupled_frame(model, cm, col, cfg)
+    x0 = np.asarray(cst.x)[list(corners)]
+    top0 = float(np.percentile(np.asarray(s.x)[:, 1], 99))
+    crossed, above, frames = [], [], []
+    t0 = time.perf_counter()
+    for i in range(n_frames):
+        action = jnp.asarray(x0 - np.array([0.0, DRAG_SPEED * (i + 1) * K * DT, 0.0]), jnp.float32)
+        s, cst, cs, cr = frame(s, cst, cs, action)
+        px, cx = np.asarray(s.x), np.asarray(cst.x)
+        crossed.append(int(cr))
+        above.append(above_surface(px, cx, np.asarray(m.faces)))
+        if out_gif is not None and i % gif_every == 0:
+            frames.append((px, cx))
+    wall = time.perf_counter() - t0
+    top1 = float(np.percentile(np.asarray(s.x)[:, 1], 99))
+    if out_gif is not None and frames:
+        cam = render.default_camera(np.array([0.2, 0.05, 0.2]), np.array([0.8, 0.4, 0.8]), direction=(0.9, 0.5, 1.0))
+        imgs = [render.render_frame(px, (0.85, 0.45, 0.25), radius=0.006, camera=cam, size=(160, 160),
+                                    meshes=[(cx, np.asarray(m.faces), (0.3, 0.5, 0.9))]) for px, cx in frames]
+        render.write_gif(np.stack(imgs), out_gif, fps=12)
+    return dict(kind=kind, traced=traced, n_particles=len(x), n_frames=n_frames, max_crossed=max(crossed),
+                max_above=max(above), final_above=above[-1], top_height_start=top0, top_height_end=top1,
+                height_loss=top0 - top1, corner_drop=DRAG_SPEED * n_frames * K * DT,
+                flags=int(cloth_collider.flags(cs)), wall_s=wall, crossed=crossed, above=above)
+
+
+def run_mobius(kind, n_frames):
+    model, x = plasticine_block((0.3, 0.1, 0.3), (0.7, 0.22, 0.7))
+    mb = mesh.mobius(48, 5, radius=0.15, width=0.08)
+    v = np.asarray(mb.vertices)[:, [0, 2, 1]] + np.array([0.5, 0.3, 0.5])  # ring horizontal
+    mb = mesh.ClothMesh(v, mb.faces)
+    allv = tuple(range(len(v)))
+    cm = cloth.make_model(mb, k_stretch=80.0, k_bend=2e-3, density=0.3, dt=K * DT, attach=allv)
+    tm = tracing.build(mb, len(x), search_radius=SEARCH_RADIUS)
+    col = cloth_collider.create(tm, model, friction=0.5, d_hat=D_HAT, softness=200.0)
+    cfg = contact.ContactConfig.create(kind, band_capacity=0, stiffness=STIFFNESS)
+    s = mpm.init_state(model, jnp.asarray(x, jnp.float32))
+    cst = cloth.init_state(cm)
+    cs = cloth_collider.init_state(col, cst.x, cst.v, s.x, s.v)
+    frame = coupled_frame(model, cm, col, cfg)
+    crossed = []
+    for i in range(n_frames):
+        action = jnp.asarray(v - np.array([0.0, DRAG_SPEED * (i + 1) * K * DT, 0.0]), jnp.float32)
+        s, cst, cs, cr = frame(s, cst, cs, action)
+        crossed.append(int(cr))
+    low = float(np.min(np.asarray(cst.x)[:, 1]))
+    return dict(kind=kind, n_particles=len(x), n_faces=int(len(mb.faces)), n_frames=n_frames,
+                max_crossed=max(crossed), strip_lowest_y=low, block_top_y=0.22,
+                flags=int(cloth_collider.flags(cs)), crossed=crossed)
+
+
+# --------------------------------------------------------------------------------- cost
+COST_RADIUS = 0.05
+
+
+def run_cost(n_total, n_near, kind, reps):
+    """float32 times [ms] of one MPM substep and its cloth-contact overhead."""
+    rng = np.random.default_rng(0)
+    disc = mesh.hex_disc(8, 0.125).transformed(1.0, (1.5, 1.0, 1.5))
+    rad = 1.0 * np.sqrt(rng.uniform(0, 1, n_total))
+    ang = rng.uniform(0, 2 * np.pi, n_total)
+    y = np.where(np.arange(n_total) < n_near, 1.0 + rng.uniform(-0.8, 0.8, n_total) * COST_RADIUS,
+                 rng.uniform(1.2, 2.5, n_total))
+    x = np.stack([1.5 + rad * np.sin(ang), y, 1.5 + rad * np.cos(ang)], 1)
+    model = mpm.make_model(dim=3, n_grid=64, dt=2e-4, domain_size=3.0,
+                           materials=[dict(kind="elastic", E=1e4, nu=0.3, rho=1e3)], particle_x=x,
+                           particle_vol=(3.0 / 64 / 2) ** 3, particle_shards=1)
+    tm = tracing.build(disc, n_total, search_radius=COST_RADIUS, band_capacity=max(n_near * 2, 256))
+    col = cloth_collider.create(tm, model, friction=0.5, d_hat=0.025, softness=200.0)
+    cfg = contact.ContactConfig.create(kind, band_capacity=0, stiffness=STIFFNESS)
+    s = mpm.init_state(model, jnp.asarray(x, jnp.float32))
+    cx = jnp.asarray(disc.vertices, jnp.float32)
+    cv = jnp.zeros_like(cx).at[:, 1].set(-0.1)
+    cs = cloth_collider.init_state(col, cx, cv, s.x, s.v)
+    plain = jax.jit(lambda s: mpm.step(model, s))
+
+    @jax.jit
+    def coupled(s, cs):
+        s_new, (f,) = contact.step(model, s, (col,), (cs,), cfg)
+        return s_new, cloth_collider.substep_update(col, cs, s.x, s_new.x, s_new.v), f
+
+    @jax.jit
+    def after(cs, s):
+        return cloth_collider.after_cloth_step(col, cs, cs.x + 1e-3, cs.v, s.x)
+
+    block = jax.block_until_ready
+    t_mpm = timeit(lambda: block(plain(s)), repeat=reps)
+    t_cpl = timeit(lambda: block(coupled(s, cs)), repeat=reps)
+    t_aft = timeit(lambda: block(after(cs, s)), repeat=reps)
+    over = t_cpl - t_mpm + t_aft / K
+    return dict(kind=kind, n_particles=n_total, n_near=n_near, mpm_substep_ms=1e3 * t_mpm,
+                contact_substep_ms=1e3 * t_cpl, after_cloth_ms=1e3 * t_aft,
+                overhead_per_substep_ms=1e3 * over, overhead_ratio=over / t_mpm)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="a few frames, small cost sizes, writes nothing")
+    ap.add_argument("--only", default="towel,mobius,cost")
+    ap.add_argument("--frames", type=int, default=100, help="towel cloth steps (2 ms each)")
+    ap.add_argument("--variants", default="forecast_traced,particle_traced,particle_untraced,forecast_untraced")
+    args = ap.parse_args()
+    parts = set(args.only.split(","))
+    out = {}
+    n_frames = 3 if args.quick else args.frames
+    if "towel" in parts:
+        rows = []
+        for tag in args.variants.split(","):
+            kind, tr = tag.split("_")
+            traced = tr == "traced"
+            gif = None if args.quick else RESULTS / f"cloth_contact_{tag}.gif"
+            r = run_towel(kind, traced, n_frames, gif_every=5, out_gif=gif)
+            rows.append(r)
+            print(tag, {k: v for k, v in r.items() if k not in ("crossed", "above")}, flush=True)
+        out["towel"] = rows
+        if not args.quick:
+            write_json("cloth_contact_towel", dict(towel=rows))
+        print_table([{k: v for k, v in r.items() if k not in ("crossed", "above")} for r in rows],
+                    ["kind", "traced", "max_crossed", "max_above", "final_above", "height_loss", "flags", "wall_s"])
+        if not args.quick:
+            t = np.arange(1, n_frames + 1) * K * DT
+            render.plot_curve(t, [r["above"] for r in rows], RESULTS / "cloth_contact_crossed.png",
+                              xlabel="time [s]", ylabel="particles above the towel",
+                              title="Fig. 2b: towel dragged onto plasticine",
+                              labels=[f"{r['kind']}, {'traced' if r['traced'] else 'unsigned'}" for r in rows])
+    if "mobius" in parts:
+        rows = [run_mobius(kind, 3 if args.quick else 100) for kind in ("forecast", "particle")]
+        out["mobius"] = rows
+        if not args.quick:
+            write_json("cloth_contact_mobius", dict(mobius=rows))
+        print_table([{k: v for k, v in r.items() if k != "crossed"} for r in rows])
+    if "cost" in parts:
+        sizes = [(1000, 1000)] if args.quick else [(10000, 1000), (1000, 1000), (100000, 1000), (10000, 10000)]
+        out["cost"] = []
+        for n, m in sizes:
+            out["cost"].append(run_cost(n, m, "forecast", 2 if args.quick else 5))
+            print(out["cost"][-1], flush=True)
+            if not args.quick:
+                write_json("cloth_contact_cost", dict(cost=out["cost"]))
+        print_table(out["cost"])
+
+
+if __name__ == "__main__":
+    main()
