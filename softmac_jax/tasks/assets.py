@@ -1,0 +1,120 @@
+"""Procedural assets of the tasks: particle sampling, grids around a region, shape meshes.
+
+Everything here runs on the host (numpy, trimesh); nothing is traced.
+
+* :func:`sample_box_random` fills a box with a given number of uniform random
+  particles (the reference's ``Shapes`` sampling), :func:`sample_cylinder_random`
+  a vertical cylinder.
+* :func:`grid_around` picks ``domain_lo`` and ``n_grid`` of an MPM grid of
+  spacing ``dx`` whose particle interior covers a region (cropped domains keep
+  the small scales cheap).
+* :func:`shape_mesh` triangulates an :mod:`softmac_jax.sdf` shape in its own
+  body frame (the sdf convention: axes of revolution along +y), with trimesh
+  primitives or the lathe surfaces of revolution; :func:`pose_vertices` places
+  the vertices with a collider's position and orientation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from softmac_jax import sdf
+
+
+def sample_box_random(lo, hi, n: int, seed: int = 0):
+    """(x (n, 3), vol (n,)) uniform random particles in the box [lo, hi] [m]."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(lo, hi, (int(n), lo.shape[0]))
+    return x, np.full(int(n), float(np.prod(hi - lo)) / int(n))
+
+
+def sample_cylinder_random(center, radius: float, y_lo: float, y_hi: float, n: int, seed: int = 0):
+    """(x (n, 3), vol (n,)) uniform random particles in a vertical cylinder (axis y) [m]."""
+    rng = np.random.default_rng(seed)
+    r = radius * np.sqrt(rng.uniform(0.0, 1.0, n))
+    phi = rng.uniform(0.0, 2 * np.pi, n)
+    y = rng.uniform(y_lo, y_hi, n)
+    c = np.asarray(center, float)
+    x = np.stack([c[0] + r * np.cos(phi), y, c[2] + r * np.sin(phi)], -1)
+    return x, np.full(n, np.pi * radius**2 * (y_hi - y_lo) / n)
+
+
+def grid_around(lo, hi, dx: float, bound: int = 3, margin: float = 0.0):
+    """``(domain_lo (3,), n_grid (3,))`` of a grid whose particle interior covers [lo, hi].
+
+    Particles may lie in ``[(bound − 1) dx, (n − bound) dx]`` from ``domain_lo``
+    (``mpm.interior_bounds``); the region is grown by ``margin`` [m] on every
+    side first.  ``lo`` entries may be given as the wall position itself by
+    passing the exact floor height (the grid starts ``bound`` nodes below it).
+    """
+    lo = np.asarray(lo, float) - margin
+    hi = np.asarray(hi, float) + margin
+    domain_lo = lo - bound * dx
+    n = np.ceil((hi - domain_lo) / dx).astype(int) + bound + 1
+    return tuple(float(v) for v in domain_lo), tuple(int(v) for v in n)
+
+
+_Y_UP = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], float)  # maps trimesh's +z axis to +y
+
+
+def shape_mesh(shape, sections: int = 32):
+    """(vertices (v, 3), faces (f, 3)) of an sdf shape in its body frame.
+
+    Boxes, spheres, ellipsoids, capsules and cylinders come from trimesh
+    primitives (axes of revolution along +y, as in :mod:`softmac_jax.sdf`); open
+    cups and lathes are their profiles revolved (``sdf.lathe_mesh``); a
+    half-space is a 2 m square at y = 0.  Mesh SDF grids are drawn as their
+    sampled box (an outline of where contact is evaluated).
+    """
+    import trimesh
+
+    if isinstance(shape, sdf.Collider):
+        shape = shape.shape
+    if isinstance(shape, sdf.Box):
+        m = trimesh.creation.box(extents=2.0 * np.asarray(shape.half_extents, float))
+    elif isinstance(shape, sdf.Sphere):
+        m = trimesh.creation.icosphere(subdivisions=2, radius=float(shape.radius))
+    elif isinstance(shape, sdf.Ellipsoid):
+        m = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+        m.apply_scale(np.asarray(shape.radii, float))
+    elif isinstance(shape, sdf.Capsule):
+        m = trimesh.creation.capsule(height=2.0 * float(shape.half_length), radius=float(shape.radius),
+                                     count=[sections, sections // 2])
+        m.vertices = m.vertices @ _Y_UP.T
+    elif isinstance(shape, sdf.Cylinder):
+        m = trimesh.creation.cylinder(radius=float(shape.radius), height=2.0 * float(shape.half_height),
+                                      sections=sections)
+        m.vertices = m.vertices @ _Y_UP.T
+    elif isinstance(shape, sdf.OpenCup):
+        prof = np.asarray(sdf.cup_profile(float(shape.inner_radius), float(shape.height), float(shape.thickness)))
+        m = sdf.lathe_mesh(prof, sections=sections)
+    elif isinstance(shape, sdf.Lathe):
+        m = sdf.lathe_mesh(np.asarray(shape.profile, float), sections=sections)
+    elif isinstance(shape, sdf.HalfSpace):
+        v = np.array([[-1, 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1]], float)
+        return v, np.array([[0, 2, 1], [0, 3, 2]])
+    elif isinstance(shape, sdf.MeshSDF):
+        ext = (np.asarray(shape.dist.shape) - 1) * float(shape.dx)
+        m = trimesh.creation.box(extents=ext)
+        m.apply_translation(np.asarray(shape.lower, float) + 0.5 * ext)
+    else:
+        raise ValueError(f"shape_mesh: no mesh for shape {type(shape).__name__}")
+    return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
+
+
+def quat_to_matrix_np(q) -> np.ndarray:
+    """(3, 3) rotation of a (w, x, y, z) quaternion (host, renormalised)."""
+    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def pose_vertices(vertices, position, orientation) -> np.ndarray:
+    """Body-frame vertices (v, 3) placed at ``position`` (3,) with quaternion ``orientation`` (4,)."""
+    return np.asarray(vertices, float) @ quat_to_matrix_np(orientation).T + np.asarray(position, float)
+
+
+__all__ = ["sample_box_random", "sample_cylinder_random", "grid_around", "shape_mesh", "quat_to_matrix_np",
+           "pose_vertices"]
