@@ -1,8 +1,16 @@
 """Command-line entry point: ``softmac <command>``.
 
 Commands:
-  demo   an elastic cube dropped on a plasticine slab (3D MLS-MPM), written
-         as a GIF (and its last frame as a PNG).
+  demo     an elastic cube dropped on a plasticine slab (3D MLS-MPM), written
+           as a GIF (and its last frame as a PNG).
+  list     the manipulation tasks, one line each.
+  run      trajectory optimisation of a task into a run directory:
+           softmac run TASK [--scale small|paper] [--iters N] [--seed S]
+           [--out DIR] [--resume]  (a progress bar with loss, gradient norm
+           and s/iter; log.jsonl, loss.png, checkpoint.npz every iteration;
+           Ctrl-C leaves a directory that --resume continues).
+  render   softmac render RUN_DIR: a GIF of the initial and the optimised
+           trajectory side by side (RUN_DIR/render.gif).
 """
 
 from __future__ import annotations
@@ -85,9 +93,49 @@ def run_demo(out: Path, n_grid: int, frames: int, fps: float, size: int, quiet: 
                 wall_s=time.perf_counter() - t0)
 
 
+def _task_list() -> str:
+    from softmac_jax import tasks
+
+    width = max(len(n) for n in tasks.names())
+    return "\n".join(f"{n:<{width}}  {tasks.get(n).summary}" for n in tasks.names())
+
+
+def _enable_compile_cache(path: Path) -> None:
+    """Persistent XLA compilation cache: a resumed run or a render does not recompile."""
+    import jax
+
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+
+def _cache_root() -> Path:
+    import os
+
+    env = os.environ.get("SOFTMAC_JAX_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "softmac_jax"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="softmac", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("list", help="list the manipulation tasks")
+    r = sub.add_parser("run", help="optimise a task's actions (trajectory optimisation with optax)")
+    r.add_argument("task", help="task name (see softmac list)")
+    r.add_argument("--scale", default="small", help="small (minutes on a CPU, default), paper (the reference's "
+                   "sizes) or tiny (smoke tests)")
+    r.add_argument("--iters", type=int, default=None, help="total optimiser iterations (default: the task's)")
+    r.add_argument("--seed", type=int, default=0, help="seed of the particle sampling (default 0)")
+    r.add_argument("--out", type=Path, default=None, help="run directory (default out/TASK-SCALE)")
+    r.add_argument("--resume", action="store_true", help="continue the run in --out")
+    r.add_argument("--cache", type=Path, default=None, help="target cache (default ~/.cache/softmac_jax/tasks)")
+    r.add_argument("--no-compile-cache", action="store_true", help="do not use the persistent XLA cache")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    v = sub.add_parser("render", help="GIF of the initial and the optimised trajectory of a run")
+    v.add_argument("run_dir", type=Path, help="a run directory of softmac run")
+    v.add_argument("--frames", type=int, default=48, help="frames per trajectory (default 48)")
+    v.add_argument("--size", type=int, default=200, help="panel size in pixels (default 200)")
+    v.add_argument("--no-compile-cache", action="store_true", help="do not use the persistent XLA cache")
     d = sub.add_parser("demo", help="elastic cube dropped on a plasticine slab (3D), written as a GIF")
     d.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     d.add_argument("--n-grid", type=int, default=32, help="grid nodes per axis (default 32)")
@@ -96,13 +144,58 @@ def main(argv=None) -> int:
     d.add_argument("--size", type=int, default=320, help="image size in pixels (default 320)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
+    if args.command == "list":
+        print(_task_list())
+        return 0
     from softmac_jax.runtime import configure_cpu
 
     configure_cpu()  # the project's XLA:CPU settings, before the first JAX computation
+    if args.command in ("run", "render"):
+        return _run_or_render(args)
     if args.command == "demo":
         info = run_demo(args.out, args.n_grid, args.frames, args.fps, args.size, args.quiet)
         print(f"wrote {info['gif']} and {info['png']} ({info['n_particles']} particles, "
               f"{info['substeps']} substeps, {info['wall_s']:.1f} s)")
+    return 0
+
+
+def _run_or_render(args) -> int:
+    from softmac_jax.tasks import runner
+
+    if args.command == "run":
+        out = args.out if args.out is not None else Path(f"out/{args.task}-{args.scale}")
+        try:  # every check before anything is written (or compiled)
+            iters = args.iters
+            if iters is None:
+                from softmac_jax import tasks
+
+                if args.task in tasks.REGISTRY and args.scale in tasks.get(args.task).configs:
+                    iters = tasks.get(args.task).configs[args.scale].iters
+            runner.check_arguments(args.task, args.scale, iters, args.seed, out, args.resume)
+        except runner.RunError as e:
+            print(f"softmac run: error: {e}", file=sys.stderr)
+            return 2
+        if not args.no_compile_cache:
+            _enable_compile_cache(_cache_root() / "xla")
+        summary = runner.run(args.task, args.scale, iters, args.seed, out, args.resume, cache_dir=args.cache,
+                             quiet=args.quiet)
+        if summary["interrupted"]:
+            print(f"interrupted after {summary['iterations']} iterations; continue with: softmac run {args.task} "
+                  f"--scale {args.scale} --seed {args.seed} --out {out} --resume --iters {iters}", file=sys.stderr)
+            return 130
+        ratio = summary.get("final_over_initial")
+        print(f"{args.task} ({args.scale}): loss {summary['initial_loss']:.4g} -> {summary['final_loss']:.4g}"
+              + (f" ({ratio:.3f} of the initial)" if ratio is not None else "")
+              + f" in {summary['iterations']} iterations, {summary['wall_s']:.0f} s; wrote {out}")
+        return 0
+    try:
+        if not args.no_compile_cache:
+            _enable_compile_cache(_cache_root() / "xla")
+        gif = runner.render(args.run_dir, n_frames=args.frames, size=args.size)
+    except runner.RunError as e:
+        print(f"softmac render: error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {gif}")
     return 0
 
 
