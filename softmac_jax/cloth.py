@@ -17,6 +17,9 @@ Contract (the same for every engine of the package)::
   MPM contact reaction averaged over the MPM substeps), or None.
 * ``state.x`` / ``state.v``: (n_vertices, 3) positions [m] / velocities [m/s];
   ``model.faces``: (n_faces, 3) int vertex indices.
+* ``state.residual`` / ``state.n_unconverged``: the last solve's residual [m/s²] and the
+  number of steps so far whose solve did not converge (floats).  Host-side drivers call
+  :func:`check_converged` on the states they get back.
 
 Model (per step of length ``h = dt``):
 
@@ -1114,11 +1117,11 @@ def _residual(x: jax.Array, p: _Inputs) -> jax.Array:
 
 
 def _potential(x: jax.Array, p: _Inputs):
-    """(g(x) − g(x_n) up to a constant [J], round-off scale [J]) of the incremental
-    potential (module docstring), for the line search.  The inertia, damping and load
-    terms are written on the step's displacement u = x − x_n (exact where x and x_n are
-    close), and the scale sums the magnitudes of every summand: a change of g below a
-    few eps times the scale is round-off."""
+    """(g(x) up to an x-independent constant [J], its round-off scale [J]): the
+    incremental potential (module docstring), for the line search.  The inertia, damping
+    and load terms are written on the step's displacement u = x − x_n (exact where x and
+    x_n are close), and the scale sums the magnitudes of every summand: a change of g
+    below a few eps times the scale is round-off."""
     mdl = p.model
     m = mdl.mass[:, None]
     h = mdl.dt
@@ -1130,9 +1133,9 @@ def _potential(x: jax.Array, p: _Inputs):
     lin = -free * (p.f_ext + m * mdl.gravity) * u
     (d1, d2), bend = _edges(mdl, x)
     mem, mem_scale = _membrane_terms(d1, d2, mdl.tri_dm_inv, mdl.tri_area, mdl.k_stretch)
-    g = jnp.sum(kin) + jnp.sum(damp) + jnp.sum(lin) + jnp.sum(mem) + ground_energy(mdl, x)
-    scale = (jnp.sum(kin) + jnp.sum(damp) + jnp.sum(jnp.abs(lin)) + jnp.sum(mem_scale)
-             + ground_energy(mdl, x))
+    e_kin, e_damp, e_ground = jnp.sum(kin), jnp.sum(damp), ground_energy(mdl, x)
+    g = e_kin + e_damp + jnp.sum(lin) + jnp.sum(mem) + e_ground
+    scale = e_kin + e_damp + jnp.sum(jnp.abs(lin)) + jnp.sum(mem_scale) + e_ground
     if bend is not None:
         eb = jnp.sum(_bending_terms(*bend, mdl.hinge_angle, mdl.hinge_weight, mdl.k_bend))
         g, scale = g + eb, scale + eb

@@ -568,6 +568,16 @@ def test_params_roundtrip_and_shape_errors():
             cloth.apply_params(model, params.replace(**{name: bad}))
     with pytest.raises(ValueError, match="ClothParams"):
         cloth.apply_params(model, {"k_stretch": 1.0})
+    # the parameters are data, not compile-time constants: new values, no new trace
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def step_with(params, state):
+        return cloth.step(cloth.apply_params(model, params), state, model.rest_x[:1])
+
+    s0 = cloth.init_state(model)
+    x_a = step_with(params, s0).x
+    x_b = step_with(params.replace(k_stretch=3 * params.k_stretch, dt=0.5 * params.dt), s0).x
+    assert float(jnp.abs(x_a - x_b).max()) > 0
 
 
 def test_rollout_contract_observe_checkpoint_and_state_gradient():
