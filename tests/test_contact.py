@@ -23,7 +23,7 @@ GRAD_RTOL = 1e-5
 MOMENTUM_ATOL = 1e-13
 # Reduced experiments (see the benchmarks for the full ones).
 REBOUND_MAX = 0.05  # forecast rebound ratio (issue figure)
-ENERGY_GAIN_MAX = 1e-3  # relative kinetic energy gain a contact model may show at impact
+ENERGY_GAIN_MAX = 1e-3  # relative gain of kinetic + gravitational energy a contact model may show at impact
 INCLINE_RTOL = 0.05  # a = g (sin theta - mu cos theta) within 5 %
 
 
@@ -625,7 +625,22 @@ def test_reduced_table2_forecast_keeps_the_liquid_in():
     assert float(np.max(rmax)) - r < RING_DEPTH_MAX  # and no particle ever went deeper
 
 
+# What each contact model must do with the dropped block (figures measured at
+# n_grid 64, dt 2e-4, float64): the lowest particle enters the band (it starts
+# 1e-3 above it), the mass-averaged vertical velocity ends above -STOPPED_VY v0
+# (free fall ends at -1.3 v0 and -1.15 v0) and no particle goes deeper than
+# DROP_DEPTH_MAX below the plane (free fall: 0.13 and 0.058 below).  Measured
+# deepest: forecast 2.7e-5 (liquid), grid 9.5e-4, particle 1.35e-2 (the
+# stiffness-1e5 penalty lets the front row in by most of a cell, dx = 1/64).
+STOPPED_VY = 0.1
+DROP_DEPTH_MAX = {"forecast": 2.5e-4, "grid": 4e-3, "particle": 1 / 64}
+
+
 def _drop(kind_material, cfg, n_steps=300, v0=2.0):
+    """A block falling at v0 onto a frictionless plane 1e-3 above its band.
+    Returns the largest upward mass-averaged velocity / v0, the largest relative
+    gain of (kinetic + gravitational) energy, and the per-step mass-averaged
+    vertical velocity / v0 and lowest particle height above the plane."""
     n_grid, dx, plane_y = 64, 1 / 64, 0.2
     y0 = plane_y + sdf.DEFAULT_D_HAT + 1e-3 - dx / 4
     x, vol = mpm.sample_box((0.4, y0), (0.6, y0 + 0.1), dx, 2)
@@ -640,20 +655,31 @@ def _drop(kind_material, cfg, n_steps=300, v0=2.0):
         return 0.5 * jnp.sum(m * jnp.sum(s.v**2, -1)) + 9.8 * jnp.sum(m * (s.x[:, 1] - plane_y))
 
     s0 = mpm.init_state(model, x, v)
-    _, (vy, e) = _run_substeps(model, s0, col, cs, cfg, n_steps,
-                               lambda s: (jnp.sum(m * s.v[:, 1]) / jnp.sum(m), energy(s)))
-    return float(np.max(np.asarray(vy))) / v0, float(np.max(np.asarray(e)) / float(energy(s0)) - 1.0)
+    _, (vy, e, low) = _run_substeps(model, s0, col, cs, cfg, n_steps,
+                                    lambda s: (jnp.sum(m * s.v[:, 1]) / jnp.sum(m), energy(s),
+                                               jnp.min(s.x[:, 1]) - plane_y))
+    vy = np.asarray(vy) / v0
+    return float(np.max(vy)), float(np.max(np.asarray(e)) / float(energy(s0)) - 1.0), vy, np.asarray(low)
+
+
+def _assert_stopped_above_plane(vy, low, model_name):
+    assert low.min() <= sdf.DEFAULT_D_HAT, ("never reached the band", low.min())
+    assert vy[-1] >= -STOPPED_VY, ("still falling", vy[-1])
+    assert low.min() >= -DROP_DEPTH_MAX[model_name], ("went through the plane", low.min())
 
 
 def test_reduced_rebound_forecast_liquid():
-    ratio, gain = _drop("liquid", contact.ContactConfig.create("forecast", band_capacity=1.0))
+    ratio, gain, vy, low = _drop("liquid", contact.ContactConfig.create("forecast", band_capacity=1.0))
+    _assert_stopped_above_plane(vy, low, "forecast")
+    assert abs(vy[-1]) <= STOPPED_VY, vy[-1]  # stopped, not bounced
     assert ratio <= REBOUND_MAX, ratio
     assert gain <= ENERGY_GAIN_MAX, gain
 
 
 @pytest.mark.parametrize("kind", ["grid", "particle"])
 def test_reduced_rebound_models_add_no_energy(kind):
-    _, gain = _drop("elastic", contact.ContactConfig.create(kind, stiffness=1e5), n_steps=150)
+    _, gain, vy, low = _drop("elastic", contact.ContactConfig.create(kind, stiffness=1e5), n_steps=150)
+    _assert_stopped_above_plane(vy, low, kind)
     assert gain <= ENERGY_GAIN_MAX, gain
 
 
