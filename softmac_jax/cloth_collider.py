@@ -47,9 +47,11 @@ Gradients: tracing (faces, z, the grid) is discrete and carries none; distances,
 normals, weights, contact velocities and the vertex forces are differentiable w.r.t.
 the vertex positions and velocities and the particle positions and velocities.
 
-Restrictions (checked where possible): the particle queries need all particles, so
-with FORECAST use ``ContactConfig.create(..., band_capacity=0)`` (its band buffer
-queries a subset) and an unsharded model (``particle_shards == 1``).
+Particle subsets: the contact stage queries a band buffer (FORECAST with
+``band_capacity`` > 0) through ``contact_query_particles(cstate, x, index)``, which
+looks up each queried particle's traced face and z by its global index; any band
+capacity works.  Restriction (checked by :func:`create`): an unsharded model
+(``particle_shards == 1``).
 Design notes and measurements: docs/cloth_contact.md.
 """
 
@@ -118,44 +120,60 @@ class ClothCollider:
         if m == tm.n_particles:
             return "particles"
         if self.n_nodes and m != self.n_nodes:
-            raise ValueError(f"ClothCollider: query at {m} points, neither the {tm.n_particles} particles nor "
-                             f"the {self.n_nodes} grid nodes (FORECAST needs band_capacity=0; sharding is "
-                             "not supported)")
+            raise ValueError(f"ClothCollider: query at {m} points without particle indices, neither the "
+                             f"{tm.n_particles} particles nor the {self.n_nodes} grid nodes (a subset of "
+                             "the particles needs contact_query_particles)")
         return "nodes"
 
+    def _particle_query(self, cstate, x, face, z, particle_v, index):
+        z = z if self.traced else jnp.zeros_like(z)
+        cq = tracing.query_faces(self.trace_model, cstate.x, cstate.v, x, face, z)
+        normal = cq.normal
+        if self.sticky:
+            vn = sum_last((particle_v.astype(x.dtype) - cq.velocity) * normal)
+            normal = jnp.where((jax.lax.stop_gradient(vn) > 0)[:, None], -normal, normal)
+        extra = (cq.face, cq.weights) if index is None else (cq.face, cq.weights, index)
+        return ContactQuery(x=x, distance=cq.distance, normal=normal, velocity=cq.velocity, extra=extra)
+
     def contact_query(self, cstate: ClothContactState, x: jax.Array) -> ContactQuery:
-        """Signed distance, normal, contact-point velocity at x (particles or grid nodes)."""
+        """Signed distance, normal, contact-point velocity at x (all particles or grid nodes)."""
         tm = self.trace_model
         ts = cstate.trace
         if self._mode(x.shape[0]) == "particles":
-            z = ts.z if self.traced else jnp.zeros_like(ts.z)
-            cq = tracing.query_faces(tm, cstate.x, cstate.v, x, ts.face, z)
-            normal = cq.normal
-            if self.sticky:
-                vn = sum_last((cstate.particle_v.astype(x.dtype) - cq.velocity) * normal)
-                normal = jnp.where((jax.lax.stop_gradient(vn) > 0)[:, None], -normal, normal)
-        else:
-            face = tracing.nearest_faces(tm, ts, cstate.x, x)
-            cq = tracing.query_faces(tm, cstate.x, cstate.v, x, face, jnp.zeros(face.shape, jnp.int8))
-            normal = cq.normal
-        return ContactQuery(x=x, distance=cq.distance, normal=normal, velocity=cq.velocity,
+            return self._particle_query(cstate, x, ts.face, ts.z, cstate.particle_v, None)
+        face = tracing.nearest_faces(tm, ts, cstate.x, x)
+        cq = tracing.query_faces(tm, cstate.x, cstate.v, x, face, jnp.zeros(face.shape, jnp.int8))
+        return ContactQuery(x=x, distance=cq.distance, normal=cq.normal, velocity=cq.velocity,
                             extra=(cq.face, cq.weights))
+
+    def contact_query_particles(self, cstate: ClothContactState, x: jax.Array, index: jax.Array) -> ContactQuery:
+        """The query at particles x (m, 3) whose global indices are ``index`` (m,) int32
+        (a band buffer's subset or one shard's particles; the contact protocol's
+        optional particle query, so FORECAST's band buffer works)."""
+        tm = self.trace_model
+        ts = cstate.trace
+        n = tm.n_particles
+        ii = jnp.minimum(index, n - 1)
+        face = jnp.where(index < n, ts.face[ii], -1)
+        return self._particle_query(cstate, x, face, ts.z[ii], cstate.particle_v[ii], index)
 
     def contact_forecast_query(self, cstate: ClothContactState, query: ContactQuery,
                                x_star: jax.Array) -> ContactQuery:
         """The query at advected points x* (n, 3) of ``query``'s particles (same faces)."""
         tm = self.trace_model
         face = query.extra[0]
-        if self.traced and self._mode(x_star.shape[0]) == "particles":
+        if self.traced and len(query.extra) == 3:
+            cq = tracing.query_forecast_rows(tm, cstate.trace, cstate.x, cstate.v, query.x, x_star, query.extra[2])
+        elif self.traced and self._mode(x_star.shape[0]) == "particles":
             cq = tracing.query_forecast(tm, cstate.trace, cstate.x, cstate.v, query.x, x_star)
         else:
             cq = tracing.query_faces(tm, cstate.x, cstate.v, x_star, face, jnp.zeros(face.shape, jnp.int8))
         return ContactQuery(x=x_star, distance=cq.distance, normal=cq.normal, velocity=cq.velocity,
-                            extra=(cq.face, cq.weights))
+                            extra=(cq.face, cq.weights) + query.extra[2:])
 
     def contact_reaction(self, cstate: ClothContactState, query: ContactQuery, force: jax.Array) -> jax.Array:
         """(n_vertices, 3) vertex forces [N] of the forces (m, 3) on the cloth at the query points."""
-        face, weights = query.extra
+        face, weights = query.extra[:2]
         return tracing.spread(self.trace_model, face, weights, force)
 
 

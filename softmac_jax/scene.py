@@ -63,6 +63,7 @@ Torque reference points: contact reactions are about each collider's
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Optional, Sequence
 
 import jax
@@ -70,6 +71,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from softmac_jax import articulated, cloth, contact, mpm, sdf
+from softmac_jax import cloth_collider as cloth_col
+from softmac_jax import mesh as mesh_lib
+from softmac_jax import tracing
 from softmac_jax.scan import Policy, checkpointed_scan
 from softmac_jax.types import pytree_dataclass, static_field
 
@@ -98,6 +102,44 @@ class BodyContact:
     softness: jax.Array
 
 
+@dataclasses.dataclass(frozen=True)
+class ClothContact:
+    """Host-side spec of one cloth's two-way contact with the MPM particles.
+
+    Attributes:
+      friction:      Coulomb coefficient μ (ignored when sticky).
+      d_hat:         contact threshold d̂ [m], 0 < d_hat < search_radius.
+      softness:      β [1/m] of the blend s = min(exp(−β d), 1) (0: s = 1).
+      sticky:        the sticky law (the taco; ``cloth_collider``).
+      traced:        use the traced penetration state (False: unsigned distance,
+                     the "without tracing" baseline).
+      search_radius: tracing search radius r [m]; None: ``d_hat + 2 dx`` of the
+                     MPM grid (room for one update's particle or cloth motion).
+    """
+
+    friction: float = 0.0
+    d_hat: float = sdf.DEFAULT_D_HAT
+    softness: float = 0.0
+    sticky: bool = False
+    traced: bool = True
+    search_radius: Optional[float] = None
+
+
+@pytree_dataclass
+class ClothContactParams:
+    """Differentiable parameters of one cloth's MPM contact.
+
+    Attributes:
+      friction:  () μ (``cloth_collider.STICKY_FRICTION`` for a sticky cloth).
+      d_hat:     () contact threshold d̂ [m].
+      softness:  () β [1/m].
+    """
+
+    friction: jax.Array
+    d_hat: jax.Array
+    softness: jax.Array
+
+
 @pytree_dataclass
 class Scene:
     """Static structure and parameters of a coupled scene (build with :func:`build`).
@@ -110,6 +152,8 @@ class Scene:
       statics:        tuple of sdf.Collider that never move.
       static_states:  tuple of sdf.ColliderState of the static colliders.
       cloths:         tuple of cloth.ClothModel.
+      cloth_colliders: tuple, per cloth: its ``cloth_collider.ClothCollider``
+                      against the MPM particles, or None (no contact).
       contact:        contact.ContactConfig of every MPM–collider pair.
       substeps:       static, MPM substeps K per coupled step.
       pose_mode:      static, "hold" or "advance" (see the module docstring).
@@ -121,6 +165,7 @@ class Scene:
     statics: tuple = ()
     static_states: tuple = ()
     cloths: tuple = ()
+    cloth_colliders: tuple = ()
     contact: Any = None
     substeps: int = static_field(default=1)
     pose_mode: str = static_field(default=DEFAULT_POSE_MODE)
@@ -133,7 +178,12 @@ class Scene:
     @property
     def has_contact(self) -> bool:
         """Whether the MPM substeps run a contact pass (static structure)."""
-        return bool(self.statics) or any(b.n_geom for b in self.bodies)
+        return bool(self.statics) or any(b.n_geom for b in self.bodies) or bool(self.contacting_cloths)
+
+    @property
+    def contacting_cloths(self) -> tuple:
+        """Indices of the cloths in contact with the particles (static structure)."""
+        return tuple(j for j, c in enumerate(self.cloth_colliders) if c is not None)
 
 
 @pytree_dataclass
@@ -144,11 +194,15 @@ class SceneState:
       mpm:    mpm.State.
       bodies: tuple of articulated.ArticulatedState, one per articulated system.
       cloths: tuple of cloth.ClothState, one per cloth.
+      cloth_contact: tuple of ``cloth_collider.ClothContactState``, one per
+              contacting cloth (order of ``Scene.contacting_cloths``): the
+              tracing state and the cloth held during the substeps.
     """
 
     mpm: mpm.State
     bodies: tuple = ()
     cloths: tuple = ()
+    cloth_contact: tuple = ()
 
 
 @pytree_dataclass
@@ -183,6 +237,7 @@ class SceneParams:
       contact:       contact.Params of the static colliders (friction, d̂, β per
                      static collider) and the config (penalty stiffness, α).
       cloths:        tuple of cloth.ClothParams.
+      cloth_contact: tuple of :class:`ClothContactParams`, one per contacting cloth.
     """
 
     mpm: Any
@@ -190,6 +245,7 @@ class SceneParams:
     body_contact: tuple = ()
     contact: Any = None
     cloths: tuple = ()
+    cloth_contact: tuple = ()
 
 
 # ---------------------------------------------------------------------------
@@ -217,15 +273,17 @@ def collider_states(scene: Scene, links: Sequence[articulated.LinkStates]) -> tu
     return out
 
 
-def _cloth_colliders(scene: Scene, cloth_states: Sequence) -> tuple:
-    """(colliders, states) of the cloths against MPM: none yet.
+def _cloth_colliders(scene: Scene, state: SceneState) -> tuple:
+    """(colliders, states) of the contacting cloths, appended after the rigid ones.
 
-    The plug for the cloth collider of the tracing work: one collider per cloth
-    appended after the rigid ones (the contact protocol's ``contact_query`` /
-    ``contact_reaction``), whose reaction, (n_vertices, 3) vertex forces [N], is
-    the cloth's ``f_ext`` (see :func:`_split_reactions`).
+    Each state holds its cloth at the start-of-step positions and velocities of
+    ``state.cloths`` (the values ``after_cloth_step`` stored; read here so that the
+    gradient w.r.t. a cloth state flows through the cloth state).
     """
-    return (), ()
+    js = scene.contacting_cloths
+    cols = tuple(scene.cloth_colliders[j] for j in js)
+    cst = tuple(cs.replace(x=state.cloths[j].x, v=state.cloths[j].v) for j, cs in zip(js, state.cloth_contact))
+    return cols, cst
 
 
 def _split_reactions(scene: Scene, reactions: tuple):
@@ -234,7 +292,9 @@ def _split_reactions(scene: Scene, reactions: tuple):
     for model in scene.bodies:
         per_body.append(tuple(reactions[k:k + model.n_geom]))
         k += model.n_geom
-    per_cloth = [reactions[k + j] if k + j < len(reactions) else None for j in range(len(scene.cloths))]
+    per_cloth = [None] * len(scene.cloths)
+    for i, j in enumerate(scene.contacting_cloths):
+        per_cloth[j] = reactions[k + i]
     return per_body, per_cloth
 
 
@@ -250,15 +310,17 @@ def _mpm_only(scene: Scene, ms: mpm.State, force) -> mpm.State:
 
 
 def _mpm_phase(scene: Scene, state: SceneState, links, force, remat: bool):
-    """K MPM substeps with contact: (mpm state, reactions averaged over the substeps)."""
-    cloth_cols, cloth_cst = _cloth_colliders(scene, state.cloths)
-    cols, cst0 = colliders(scene) + cloth_cols, collider_states(scene, links) + cloth_cst
+    """K MPM substeps with contact: (mpm state, reactions averaged over the
+    substeps, the contacting cloths' collider states after the substeps)."""
+    rigid = colliders(scene)
+    cloth_cols, cloth_cst = _cloth_colliders(scene, state)
+    cols, cst0 = rigid + cloth_cols, collider_states(scene, links) + cloth_cst
     ms = state.mpm
-    n_static, n_rigid, dt = len(scene.statics), len(colliders(scene)), scene.mpm.dt
+    n_static, n_rigid, dt = len(scene.statics), len(rigid), scene.mpm.dt
 
     def substep(carry, _):
         ms, cst, acc = carry
-        ms, reactions = contact.step(scene.mpm, ms, cols, cst, scene.contact, force)
+        new, reactions = contact.step(scene.mpm, ms, cols, cst, scene.contact, force)
         reactions = tuple(reactions)
         if scene.pose_mode == "advance":
             # torque about the start-of-step reference point: tau_0 = tau_k + (p_k - p_0) x F
@@ -267,15 +329,18 @@ def _mpm_phase(scene: Scene, state: SceneState, links, force, remat: bool):
                 for r, c, c0 in zip(reactions[n_static:n_rigid], cst[n_static:n_rigid], cst0[n_static:n_rigid])
             ) + reactions[n_rigid:]
             cst = cst[:n_static] + tuple(sdf.advance(c, dt) for c in cst[n_static:n_rigid]) + cst[n_rigid:]
+        if cloth_cols:  # the particles moved: trace z (the cloth is held)
+            cst = cst[:n_rigid] + tuple(cloth_col.substep_update(c, cs, ms.x, new.x, new.v)
+                                        for c, cs in zip(cloth_cols, cst[n_rigid:]))
         acc = jax.tree.map(jnp.add, acc, reactions)
-        return (ms, cst, acc), None
+        return (new, cst, acc), None
 
     if remat:
         substep = jax.checkpoint(substep)
     shapes = jax.eval_shape(lambda: contact.step(scene.mpm, ms, cols, cst0, scene.contact, force)[1])
     zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tuple(shapes))
-    (ms, _, acc), _ = jax.lax.scan(substep, (ms, cst0, zeros), None, length=scene.substeps)
-    return ms, jax.tree.map(lambda a: a / scene.substeps, acc)
+    (ms, cst, acc), _ = jax.lax.scan(substep, (ms, cst0, zeros), None, length=scene.substeps)
+    return ms, jax.tree.map(lambda a: a / scene.substeps, acc), tuple(cst[n_rigid:])
 
 
 def _entry(seq, i):
@@ -300,8 +365,9 @@ def step(scene: Scene, state: SceneState, action: Optional[SceneAction] = None, 
     action = SceneAction() if action is None else action
     _check_action(scene, action)
     links = tuple(articulated.link_states(m, s) for m, s in zip(scene.bodies, state.bodies))
+    ccs = ()
     if scene.has_contact:
-        ms, reactions = _mpm_phase(scene, state, links, action.mpm, remat_substeps)
+        ms, reactions, ccs = _mpm_phase(scene, state, links, action.mpm, remat_substeps)
         per_body, per_cloth = _split_reactions(scene, reactions)
     else:
         ms = _mpm_only(scene, state.mpm, action.mpm)
@@ -315,7 +381,10 @@ def step(scene: Scene, state: SceneState, action: Optional[SceneAction] = None, 
         bodies.append(articulated.step(model, st, _entry(action.bodies, i), f_ext))
     cloths = tuple(cloth.step(model, st, _entry(action.cloths, j), per_cloth[j])
                    for j, (model, st) in enumerate(zip(scene.cloths, state.cloths)))
-    return SceneState(mpm=ms, bodies=tuple(bodies), cloths=cloths)
+    # the mesh moved: grid rebuilt, z traced, the new cloth held for the next substeps
+    ccs = tuple(cloth_col.after_cloth_step(scene.cloth_colliders[j], cs, cloths[j].x, cloths[j].v, ms.x)
+                for j, cs in zip(scene.contacting_cloths, ccs))
+    return SceneState(mpm=ms, bodies=tuple(bodies), cloths=cloths, cloth_contact=ccs)
 
 
 def _check_action(scene: Scene, action: SceneAction) -> None:
@@ -405,7 +474,9 @@ def get_params(scene: Scene) -> SceneParams:
                        bodies=tuple(articulated.get_params(b) for b in scene.bodies),
                        body_contact=tuple(scene.body_contact),
                        contact=contact.get_params(scene.statics, scene.contact),
-                       cloths=tuple(cloth.get_params(c) for c in scene.cloths))
+                       cloths=tuple(cloth.get_params(c) for c in scene.cloths),
+                       cloth_contact=tuple(ClothContactParams(friction=c.friction, d_hat=c.d_hat, softness=c.softness)
+                                           for c in scene.cloth_colliders if c is not None))
 
 
 def apply_params(scene: Scene, params: SceneParams) -> Scene:
@@ -418,7 +489,8 @@ def apply_params(scene: Scene, params: SceneParams) -> Scene:
     if not isinstance(params, SceneParams):
         raise TypeError(f"params: expected scene.SceneParams (see scene.get_params), got {type(params).__name__}")
     for name, got, want in (("bodies", params.bodies, scene.bodies), ("body_contact", params.body_contact, scene.bodies),
-                            ("cloths", params.cloths, scene.cloths)):
+                            ("cloths", params.cloths, scene.cloths),
+                            ("cloth_contact", params.cloth_contact, scene.contacting_cloths)):
         if len(got) != len(want):
             raise ValueError(f"params.{name}: {len(got)} entries for {len(want)} systems")
     contacts = []
@@ -430,12 +502,22 @@ def apply_params(scene: Scene, params: SceneParams) -> Scene:
                 raise ValueError(f"params.body_contact[{i}].{f}: expected shape (), got {v.shape}")
             vals[f] = v.astype(jnp.asarray(getattr(old, f)).dtype)
         contacts.append(BodyContact(**vals))
+    cloth_cols = list(scene.cloth_colliders)
+    for i, (j, new) in enumerate(zip(scene.contacting_cloths, params.cloth_contact)):
+        old, vals = cloth_cols[j], {}
+        for f in ("friction", "d_hat", "softness"):
+            v = jnp.asarray(getattr(new, f))
+            if v.shape != ():
+                raise ValueError(f"params.cloth_contact[{i}].{f}: expected shape (), got {v.shape}")
+            vals[f] = v.astype(getattr(old, f).dtype)
+        cloth_cols[j] = old.replace(**vals)
     statics, config = contact.apply_params(scene.statics, scene.contact, params.contact)
     return scene.replace(
         mpm=mpm.apply_params(scene.mpm, params.mpm),
         bodies=tuple(articulated.apply_params(b, p) for b, p in zip(scene.bodies, params.bodies)),
         body_contact=tuple(contacts), statics=tuple(statics), contact=config,
-        cloths=tuple(cloth.apply_params(c, p) for c, p in zip(scene.cloths, params.cloths)))
+        cloths=tuple(cloth.apply_params(c, p) for c, p in zip(scene.cloths, params.cloths)),
+        cloth_colliders=tuple(cloth_cols))
 
 
 # ---------------------------------------------------------------------------
@@ -503,10 +585,51 @@ def _body_contact(i: int, bc, dtype) -> BodyContact:
     return BodyContact(**{k: jnp.asarray(v, dtype) for k, v in vals.items()})
 
 
+_CLOTH_CONTACT_KEYS = tuple(f.name for f in dataclasses.fields(ClothContact))
+
+
+def _cloth_contact_spec(j: int, spec) -> Optional[ClothContact]:
+    """The validated ClothContact of cloths[j] (None: no contact)."""
+    if spec is None:
+        return None
+    name = f"cloth_contact[{j}]"
+    if isinstance(spec, dict):
+        unknown = set(spec) - set(_CLOTH_CONTACT_KEYS)
+        if unknown:
+            raise ValueError(f"{name}: unknown keys {sorted(unknown)} (use {', '.join(_CLOTH_CONTACT_KEYS)})")
+        spec = ClothContact(**spec)
+    if not isinstance(spec, ClothContact):
+        raise ValueError(f"{name}: expected a scene.ClothContact, a dict or None, got {type(spec).__name__}")
+    for f in ("friction", "d_hat", "softness"):
+        v = getattr(spec, f)
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not np.isfinite(v):
+            raise ValueError(f"{name}.{f}: must be a finite number, got {v!r}")
+    if spec.friction < 0 or spec.softness < 0:
+        raise ValueError(f"{name}: friction and softness must be >= 0, got {spec.friction!r}, {spec.softness!r}")
+    if not spec.d_hat > 0:
+        raise ValueError(f"{name}.d_hat: must be > 0, got {spec.d_hat!r}")
+    r = spec.search_radius
+    if r is not None and not (np.isfinite(float(r)) and float(r) > spec.d_hat):
+        raise ValueError(f"{name}.search_radius: must be > d_hat = {spec.d_hat:g} m, got {r!r}")
+    return spec
+
+
+def _cloth_collider(j: int, spec: ClothContact, cm, mpm_model: mpm.Model, dtype):
+    """(host) The tracing model and ClothCollider of cloths[j] against the particles."""
+    r = spec.d_hat + 2.0 * float(mpm_model.dx) if spec.search_radius is None else float(spec.search_radius)
+    rest = mesh_lib.ClothMesh(np.asarray(cm.rest_x, np.float64), np.asarray(cm.faces, np.int64))
+    tm = tracing.build(rest, mpm_model.n_particles, search_radius=r)
+    try:
+        return cloth_col.create(tm, mpm_model, friction=spec.friction, d_hat=spec.d_hat, softness=spec.softness,
+                                sticky=spec.sticky, traced=spec.traced, dtype=dtype)
+    except ValueError as e:
+        raise ValueError(f"cloth_contact[{j}]: {e}") from None
+
+
 def build(mpm_model: mpm.Model, mpm_state: Optional[mpm.State] = None, *,
           bodies: Sequence = (), body_states: Sequence = (), body_contact: Sequence = (),
           statics: Sequence = (), static_states: Sequence = (),
-          cloths: Sequence = (), cloth_states: Sequence = (),
+          cloths: Sequence = (), cloth_states: Sequence = (), cloth_contact=(),
           contact_model=None, substeps: Optional[int] = None, pose_mode: str = DEFAULT_POSE_MODE):
     """Validate and assemble a coupled scene; returns ``(scene, initial SceneState)``.
 
@@ -524,6 +647,12 @@ def build(mpm_model: mpm.Model, mpm_state: Optional[mpm.State] = None, *,
       statics: static colliders (``sdf.Collider``: shape, friction, d̂, β);
         static_states: their ``sdf.ColliderState`` poses.
       cloths: cloth models; cloth_states: their initial states (default rest).
+      cloth_contact: per cloth, a :class:`ClothContact`, a dict of its fields or
+        None (that cloth does not touch the particles); one spec or dict alone
+        applies to every cloth; empty (default): no cloth contact.  Each
+        contacting cloth gets a tracing model (``tracing.build`` on its rest
+        mesh) and a ``cloth_collider.ClothCollider``, and its initial
+        ``ClothContactState`` (z = 0: every particle on its legal side).
       contact_model: "grid", "particle", "forecast" or a ContactConfig (default
         forecast), one for every pair of the scene.
       substeps: MPM substeps K per coupled step (default: the rigid/cloth time
@@ -532,6 +661,8 @@ def build(mpm_model: mpm.Model, mpm_state: Optional[mpm.State] = None, *,
     Raises:
       ValueError naming the offending argument: unknown contact model or pose
       mode; a body or cloth time step that is not ``substeps`` MPM substeps; a
+      bad ``cloth_contact`` entry (unknown key, negative value, search radius not
+      above d̂, a sharded MPM model); a
       geom or static collider that comes nowhere near the MPM domain; a cloth
       with no faces; dtypes that differ from the MPM model's; mismatched counts
       or shapes.  TypeError for a static collider contact cannot use.
@@ -587,11 +718,24 @@ def build(mpm_model: mpm.Model, mpm_state: Optional[mpm.State] = None, *,
         names = [f"bodies[{i}] geom {g} {b.geom_names[g]!r} ({b.geom_type[g]})" for g in range(b.n_geom)]
         if b.n_geom:
             _check_inside(names, mpm_model, articulated.geom_colliders(b, bc.d_hat, bc.softness), _geom_states(b, st))
+    if isinstance(cloth_contact, (ClothContact, dict)):
+        cloth_contact = (cloth_contact,) * len(cloths)
+    cloth_contact = tuple(cloth_contact)
+    if cloth_contact and len(cloth_contact) != len(cloths):
+        raise ValueError(f"cloth_contact: {len(cloth_contact)} entries for {len(cloths)} cloths (None: no contact)")
+    specs = [_cloth_contact_spec(j, c) for j, c in enumerate(cloth_contact)] or [None] * len(cloths)
+    cloth_cols = tuple(None if sp is None else _cloth_collider(j, sp, cloths[j], mpm_model, dtype)
+                       for j, sp in enumerate(specs))
+    for j, cs in enumerate(cloth_states):
+        if specs[j] is not None and jnp.shape(cs.x) != (cloths[j].n_vertices, 3):
+            raise ValueError(f"cloth_states[{j}].x: expected shape {(cloths[j].n_vertices, 3)}, got {jnp.shape(cs.x)}")
+    ccs = tuple(cloth_col.init_state(cloth_cols[j], cloth_states[j].x, cloth_states[j].v, mpm_state.x, mpm_state.v)
+                for j in range(len(cloths)) if cloth_cols[j] is not None)
     scene = Scene(mpm=mpm_model, bodies=bodies, body_contact=pairs, statics=statics,
-                  static_states=tuple(static_states), cloths=cloths, contact=config,
+                  static_states=tuple(static_states), cloths=cloths, cloth_colliders=cloth_cols, contact=config,
                   substeps=substeps, pose_mode=pose_mode)
-    return scene, SceneState(mpm=mpm_state, bodies=body_states, cloths=cloth_states)
+    return scene, SceneState(mpm=mpm_state, bodies=body_states, cloths=cloth_states, cloth_contact=ccs)
 
 
-__all__ = ["POSE_MODES", "DEFAULT_POSE_MODE", "BodyContact", "Scene", "SceneState", "SceneAction", "SceneParams",
+__all__ = ["POSE_MODES", "DEFAULT_POSE_MODE", "BodyContact", "ClothContact", "ClothContactParams", "Scene", "SceneState", "SceneAction", "SceneParams",
            "colliders", "collider_states", "step", "rollout", "hold_actions", "get_params", "apply_params", "build"]

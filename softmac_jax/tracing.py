@@ -957,6 +957,30 @@ def query_forecast(model: TraceModel, state: TraceState, cloth_x, cloth_v, x, x_
     """
     xr, face, z, side = _rows(state, x, index)
     xn = x_new if index is None else x_new[jnp.minimum(index, x.shape[0] - 1)]
+    return _forecast(model, cloth_x, cloth_v, xr, xn, face, z, side)
+
+
+def query_forecast_rows(model: TraceModel, state: TraceState, cloth_x, cloth_v, x_rows, x_new_rows,
+                        index) -> ClothQuery:
+    """:func:`query_forecast` for already gathered particles (a band buffer or a shard).
+
+    Args:
+      x_rows, x_new_rows: (m, 3) positions of the last update and forecast ones [m]
+        of the particles ``index``.
+      index: (m,) int32 global particle indices (n_particles or more: an invalid row).
+    """
+    face, z, side = _state_rows(model, state, index)
+    return _forecast(model, cloth_x, cloth_v, x_rows, x_new_rows, face, z, side)
+
+
+def _state_rows(model, state, index):
+    """(face, z, side) of the particles ``index`` (m,) (n_particles or more: face -1)."""
+    n = model.n_particles
+    ii = jnp.minimum(index, n - 1)
+    return jnp.where(index < n, state.face[ii], -1), state.z[ii], state.side[ii]
+
+
+def _forecast(model, cloth_x, cloth_v, xr, xn, face, z, side):
     X = jax.lax.stop_gradient(cloth_x)
     p = jax.lax.stop_gradient(xn)
     tri = _face_vertices(model, X)
