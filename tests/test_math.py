@@ -6,7 +6,10 @@ and the sign convention on random, repeated (F = I, two equal values),
 near-zero and inverted matrices in 2D and 3D, float32 and float64.
 ``isotropic_map`` is checked against a direct fixed-corotated formula (R from
 numpy's LAPACK SVD) and its gradient against central finite differences in
-float64, including at F = I and at two equal singular values.
+float64, including at F = I and at two equal singular values.  mpm's
+fixed-corotated stress (polar fast path and SVD fallback, the branch taken
+asserted) is checked against scipy.linalg.polar and its gradient against
+central differences.
 """
 
 import jax
@@ -307,33 +310,90 @@ def test_polar_rotation_gradient_vs_fd(dim):
         assert abs(ad - fd) <= FD_RTOL * max(abs(fd), 1.0), (float(ad), float(fd))
 
 
+# mpm's fixed-corotated Kirchhoff stress vs scipy.linalg.polar (float64): tau is
+# O(10) here; measured max error <= 1.3e-15 relative to max |tau| (2D and 3D,
+# both branches).  Gradients of sum(W tau) vs central differences along random
+# directions: measured <= 1.8e-9 relative (truncation + round-off at FD_STEP);
+# the two paths' gradients where both apply: <= 2.1e-15 relative to the largest.
+TAU_RTOL = 1e-13
+TAU_GRAD_RTOL = 1e-7
+PATHS_GRAD_RTOL = 1e-12
+
+
+def _tau_reference(F, mu, lam):
+    """tau = 2 mu (F - R) F^T + lam (J - 1) J I with R the rotation closest to F:
+    scipy's polar factor where det F > 0; R = I for the diagonal inverted F
+    (its signed SVD is I diag(F) I)."""
+    import scipy.linalg
+
+    d = F.shape[-1]
+    out = []
+    for Fi, m, l in zip(F, mu, lam):
+        J = np.linalg.det(Fi)
+        if J > 0:
+            R = scipy.linalg.polar(Fi)[0]
+        else:
+            assert np.allclose(Fi, np.diag(np.diag(Fi)), rtol=0, atol=0) and np.all(np.diag(Fi)[:-1] > 0)
+            R = np.eye(d)
+        out.append(2 * m * (Fi - R) @ Fi.T + l * (J - 1) * J * np.eye(d))
+    return np.stack(out)
+
+
 @pytest.mark.parametrize("dim", DIMS)
-def test_corotated_polar_path_equals_svd_path(dim):
-    """mpm's fixed-corotated stress: the polar branch and the SVD fallback
-    (taken when some det F <= POLAR_DET_MIN) agree to round-off, value and gradient."""
+def test_corotated_polar_path_equals_svd_path(dim, monkeypatch):
+    """mpm's fixed-corotated stress on both branches: the polar branch (every
+    det F > POLAR_DET_MIN) and the SVD fallback (one det F < 0), each checked
+    to have run, against scipy's polar decomposition (value) and central
+    differences (gradient), and against each other where both apply."""
     from softmac_jax import mpm
 
     F = jnp.asarray(_positive_cases(dim))
     n = len(F)
     p = dict(mu=jnp.full((n,), 3.0), lam=jnp.full((n,), 5.0), kind=jnp.zeros((n,), jnp.int32))
     F_bad = F.at[0].set(jnp.diag(jnp.asarray([1.0] * (dim - 1) + [-0.5])))  # forces the fallback
-    W = jnp.asarray(np.random.default_rng(2).normal(size=F.shape))
+    rng = np.random.default_rng(2)
+    W = jnp.asarray(rng.normal(size=F.shape))
 
     fn = mpm._make_spectral_fn((mpm.Material.ELASTIC,), False)
 
-    def ref_tau(F):  # tau = P F^T with P from the SVD-based isotropic_map
+    def svd_tau(F):  # tau = P F^T with P from the SVD-based isotropic_map
         return jnp.einsum("nij,nkj->nik", isotropic_map(fn, F, p)[:, 0], F)
+
+    # Which branch _corotated_tau takes: its lax.cond predicate, recorded while
+    # values_and_grads is traced and returned with the values.
+    preds = []
+    cond = jax.lax.cond
+
+    def recording_cond(pred, *args, **kw):
+        preds.append(pred)
+        return cond(pred, *args, **kw)
 
     @jax.jit
     def values_and_grads(F):
-        # One compilation for both paths (was four): jax.vjp gives each value
-        # together with the gradient of sum(W * value).
-        tau, pull_fast = jax.vjp(lambda F: mpm._corotated_tau(F, p), F)
-        ref, pull_ref = jax.vjp(ref_tau, F)
-        return tau, ref, pull_fast(W)[0], pull_ref(W)[0]
+        # One compilation for both paths: jax.vjp gives each value together
+        # with the gradient of sum(W * value).
+        with monkeypatch.context() as mp:
+            mp.setattr(jax.lax, "cond", recording_cond)
+            tau, pull_fast = jax.vjp(lambda F: mpm._corotated_tau(F, p), F)
+        took_polar = preds[-1]
+        ref, pull_ref = jax.vjp(svd_tau, F)
+        return tau, ref, pull_fast(W)[0], pull_ref(W)[0], took_polar
 
+    assert len(preds) == 0
+    assert bool(values_and_grads(F)[4]) and not bool(values_and_grads(F_bad)[4])
+    assert len(preds) == 1  # one trace for both
+
+    loss = lambda F: jnp.sum(W * values_and_grads(F)[0])  # noqa: E731  (same compilation)
     for Fx in (F, F_bad):
-        tau, ref, g_fast, g_ref = values_and_grads(Fx)
-        np.testing.assert_allclose(np.asarray(tau), np.asarray(ref), atol=1e-11)
-        if Fx is F:  # gradients compared where the fast path takes the polar branch
-            np.testing.assert_allclose(np.asarray(g_fast), np.asarray(g_ref), atol=1e-9)
+        tau, svd_ref, g_fast, g_svd, _ = values_and_grads(Fx)
+        ref = _tau_reference(np.asarray(Fx), np.asarray(p["mu"]), np.asarray(p["lam"]))
+        scale = np.abs(ref).max()
+        np.testing.assert_allclose(np.asarray(tau), ref, rtol=TAU_RTOL, atol=TAU_RTOL * scale)
+        np.testing.assert_allclose(np.asarray(svd_ref), ref, rtol=TAU_RTOL, atol=TAU_RTOL * scale)
+        for _ in range(3):
+            dF = jnp.asarray(rng.normal(size=F.shape))
+            fd = float(_fd_directional(loss, Fx, dF))
+            ad = float(jnp.sum(g_fast * dF))
+            assert abs(ad - fd) <= TAU_GRAD_RTOL * abs(fd), (ad, fd)
+        g_scale = float(jnp.abs(g_svd).max())
+        np.testing.assert_allclose(np.asarray(g_fast), np.asarray(g_svd), rtol=PATHS_GRAD_RTOL, atol=PATHS_GRAD_RTOL * g_scale)
