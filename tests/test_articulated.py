@@ -399,7 +399,7 @@ def test_stiff_pd_implicit_is_stable_explicit_diverges():
     final, _ = _rollout(implicit, art.init_state(implicit), ctrl, None)
     assert final.q.dtype == jnp.float32
     # kp·Δx balances gravity on y-sliding fingers? gravity is along -z: no static offset
-    np.testing.assert_allclose(final.q, target, atol=1e-4)
+    np.testing.assert_allclose(final.q, target, rtol=0, atol=1e-4)
     assert float(np.max(np.abs(final.qd))) < 1e-3
     explicit = _stiff_gripper("euler")  # joint damping only is implicit: the servo is explicit
     final_e, _ = _rollout(explicit, art.init_state(explicit), ctrl, None)
@@ -535,7 +535,7 @@ def test_wrench_convention_and_point_velocity():
     mass = float(model.params.body_mass[0])
     expected = qd0[:3] + steps * float(model.params.dt) * (force / mass + np.asarray(model.params.gravity))
     np.testing.assert_allclose(out["vel"][0, 0], expected, rtol=1e-12)
-    np.testing.assert_allclose(out["ang_vel"][0, 0], 0.0, atol=1e-14)
+    np.testing.assert_allclose(out["ang_vel"][0, 0], 0.0, rtol=0, atol=1e-14)
     links = art.LinkStates(
         pos=out["xpos"][0], quat=out["quat"][0], rot=out["xmat"][0], com=out["xipos"][0],
         vel=out["vel"][0], ang_vel=np.array([[0.0, 0.0, 2.0]]),

@@ -417,12 +417,13 @@ def test_builder_geoms_match_mjcf():
     assert built.geom_type == ("capsule", "ellipsoid", "sdf") and built.geom_names == ("cap", "ell", "cup")
     for a, b in zip(jax.tree.leaves(built.geom_shape[:2]), jax.tree.leaves(ref.geom_shape)):
         np.testing.assert_allclose(a, b, rtol=1e-15)
-    np.testing.assert_allclose(built.params.geom_pos[:2], ref.params.geom_pos, atol=1e-15)
-    np.testing.assert_allclose(built.params.geom_quat[:2], ref.params.geom_quat, atol=1e-12)
+    np.testing.assert_allclose(built.params.geom_pos[:2], ref.params.geom_pos, rtol=0, atol=1e-15)
+    # The MJCF text carries the quaternion to 9 significant digits (_fmt): 5e-10 at most.
+    np.testing.assert_allclose(built.params.geom_quat[:2], ref.params.geom_quat, rtol=0, atol=1e-9)
     np.testing.assert_allclose(built.params.geom_friction[:2], ref.params.geom_friction)
     cup = art.geom_states(built, art.init_state(built))[2]
-    np.testing.assert_allclose(cup.position, [0.1, 0.3, 0.3], atol=1e-15)
-    np.testing.assert_allclose(cup.orientation, [1, 0, 0, 0], atol=1e-15)  # no shape-frame rotation
+    np.testing.assert_allclose(cup.position, [0.1, 0.3, 0.3], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(cup.orientation, [1, 0, 0, 0], rtol=0, atol=1e-15)  # no shape-frame rotation
     cols = art.geom_colliders(built, d_hat=1e-3)
     assert cols[2].shape is built.geom_shape[2] and float(cols[0].friction) == pytest.approx(0.4)
     assert float(cols[1].d_hat) == 1e-3
@@ -438,7 +439,7 @@ def test_y_up_and_default_dtype():
     assert panda.dtype == jnp.float64
     np.testing.assert_array_equal(panda.params.gravity, [0.0, -9.81, 0.0])
     kin = art.kinematics(panda, panda.params.qpos0)
-    np.testing.assert_allclose(kin.xaxis[0], [0.0, 1.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(kin.xaxis[0], [0.0, 1.0, 0.0], rtol=0, atol=1e-15)
     assert float(kin.xpos[panda.body_index("hand")][1]) > 0.5  # the arm stands up along +y
     for name in mjcf.MODEL_NAMES:
         assert float(mjcf.load_model(name, geoms="none").params.gravity[1]) < 0, name

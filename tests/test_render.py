@@ -145,7 +145,7 @@ def test_mesh_crossing_the_near_plane_matches_analytic_floor():
     assert _covered(mesh).sum() > 0.5 * mesh.shape[0] * mesh.shape[1]
     assert np.mean(_covered(mesh) == _covered(floor)) > 0.99  # horizon row may differ
     both = _covered(mesh) & _covered(floor)
-    np.testing.assert_allclose(mesh[both], floor[both], atol=COLOR_TOL)
+    np.testing.assert_allclose(mesh[both], floor[both], rtol=0, atol=COLOR_TOL)
 
 
 def test_mesh_and_particles_share_the_zbuffer():
@@ -174,10 +174,10 @@ def test_lambert_shading_follows_the_light():
     grazing = R.render_frame(None, light_dir=(1, 0, 0), **kw)
     oblique = R.render_frame(None, light_dir=(1, 0, 1), **kw)
     lin = R._to_linear(albedo)
-    np.testing.assert_allclose(facing[8, 8], _srgb_u8(lin), atol=COLOR_TOL)
-    np.testing.assert_allclose(grazing[8, 8], _srgb_u8(ambient * lin), atol=COLOR_TOL)
+    np.testing.assert_allclose(facing[8, 8], _srgb_u8(lin), rtol=0, atol=COLOR_TOL)
+    np.testing.assert_allclose(grazing[8, 8], _srgb_u8(ambient * lin), rtol=0, atol=COLOR_TOL)
     cos45 = ambient + (1 - ambient) * math.cos(math.pi / 4)
-    np.testing.assert_allclose(oblique[8, 8], _srgb_u8(cos45 * lin), atol=COLOR_TOL)
+    np.testing.assert_allclose(oblique[8, 8], _srgb_u8(cos45 * lin), rtol=0, atol=COLOR_TOL)
     # A sphere lit from +x is brighter on its right half than on its left.
     img = R.render_frame(np.zeros((1, 3)), particle_colors=WHITE, radius=0.8,
                          camera=cam, size=(32, 32), light_dir=(1, 0, 0),
@@ -188,7 +188,7 @@ def test_lambert_shading_follows_the_light():
     # Pixel (16, 16) has its centre 0.5 px right of the disc centre (radius 12.8 px),
     # so the impostor normal there has n_x = 0.5 / 12.8 towards the light.
     shade = ambient + (1 - ambient) * 0.5 / 12.8
-    np.testing.assert_allclose(img[16, 16], _srgb_u8([shade] * 3), atol=COLOR_TOL)
+    np.testing.assert_allclose(img[16, 16], _srgb_u8([shade] * 3), rtol=0, atol=COLOR_TOL)
 
 
 def test_smooth_normals_vary_flat_normals_do_not():
@@ -237,10 +237,10 @@ def test_floor_and_shadow():
                                              (96, 96))
     shadowed = img[int(rs), int(cs)]
     lit = img[int(rl), int(cl)]
-    np.testing.assert_allclose(shadowed, _srgb_u8([ambient * lin] * 3), atol=COLOR_TOL)
-    np.testing.assert_allclose(lit, _srgb_u8([lin] * 3), atol=COLOR_TOL)
+    np.testing.assert_allclose(shadowed, _srgb_u8([ambient * lin] * 3), rtol=0, atol=COLOR_TOL)
+    np.testing.assert_allclose(lit, _srgb_u8([lin] * 3), rtol=0, atol=COLOR_TOL)
     no_shadow = R.render_frame(np.array([[0.0, 0.5, 0.0]]), shadows=False, **kw)
-    np.testing.assert_allclose(no_shadow[int(rs), int(cs)], lit, atol=COLOR_TOL)
+    np.testing.assert_allclose(no_shadow[int(rs), int(cs)], lit, rtol=0, atol=COLOR_TOL)
 
 
 def test_2d_mode_places_particle_at_expected_pixel():
@@ -255,7 +255,7 @@ def test_2d_mode_places_particle_at_expected_pixel():
     assert abs(ci - 25.5) < CENTRE_TOL_PX and abs(cj - 25.5) < CENTRE_TOL_PX
     assert abs(math.sqrt(mask.sum() / math.pi) - 2.0) < RADIUS_TOL_PX
     expected = np.round(R.PALETTE[liquid] * 255)
-    np.testing.assert_allclose(img[25, 25], expected, atol=COLOR_TOL)  # flat disc
+    np.testing.assert_allclose(img[25, 25], expected, rtol=0, atol=COLOR_TOL)  # flat disc
 
 
 def test_material_palette_maps_kinds_and_enums():
@@ -283,7 +283,7 @@ def test_default_camera_frames_the_box():
         assert np.all(depth > 0)
         assert np.all((cols > 0) & (cols < w) & (rows > 0) & (rows < h))
         c, r, _ = R.project_points(cam, [0.5 * (lo + hi)], (h, w))
-        np.testing.assert_allclose([c[0], r[0]], [w / 2, h / 2], atol=1e-9)
+        np.testing.assert_allclose([c[0], r[0]], [w / 2, h / 2], rtol=0, atol=1e-9)
 
 
 def test_accepts_jax_arrays_and_supersampling():

@@ -170,9 +170,9 @@ KNOWN = [
 def test_known_values(key, x, d_exp, n_exp):
     shape = SHAPES[key]
     d, n = _eval(shape, [x])
-    np.testing.assert_allclose(d[0], d_exp, atol=EXACT_ATOL)
+    np.testing.assert_allclose(d[0], d_exp, rtol=0, atol=EXACT_ATOL)
     np.testing.assert_allclose(n[0], np.asarray(n_exp) / np.linalg.norm(n_exp),
-                               atol=EXACT_ATOL)
+                               rtol=0, atol=EXACT_ATOL)
 
 
 def test_lathe_glass_values():
@@ -186,10 +186,10 @@ def test_lathe_glass_values():
     r_out = 0.05 + slope * y
     mid = r_out - 0.5 * wall * np.sqrt(1 + slope**2)
     d, n = _eval(shape, [[mid, y, 0.0], [0.0, -0.01, 0.0], [0.0, 0.5 / 64, 0.0]])
-    np.testing.assert_allclose(d[0], -0.5 * wall, atol=EXACT_ATOL)
-    np.testing.assert_allclose(d[1], 0.01, atol=EXACT_ATOL)
-    np.testing.assert_allclose(d[2], -0.5 / 64, atol=EXACT_ATOL)  # bottom: 1/64 thick
-    np.testing.assert_allclose(n[1], [0, -1, 0], atol=EXACT_ATOL)
+    np.testing.assert_allclose(d[0], -0.5 * wall, rtol=0, atol=EXACT_ATOL)
+    np.testing.assert_allclose(d[1], 0.01, rtol=0, atol=EXACT_ATOL)
+    np.testing.assert_allclose(d[2], -0.5 / 64, rtol=0, atol=EXACT_ATOL)  # bottom: 1/64 thick
+    np.testing.assert_allclose(n[1], [0, -1, 0], rtol=0, atol=EXACT_ATOL)
     assert prof.shape == (6, 2)
 
 
@@ -204,9 +204,9 @@ def test_normal_is_gradient(key):
     x = _sample_points(shape)
     _, n = _eval(shape, x)
     g = _derivs(shape, _identity(shape.dim), x)["jx"][:, 0]
-    np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, rtol=0, atol=1e-12)
     np.testing.assert_allclose(n, g / np.linalg.norm(g, axis=-1, keepdims=True),
-                               atol=NORMAL_GRAD_ATOL)
+                               rtol=0, atol=NORMAL_GRAD_ATOL)
 
 
 @pytest.mark.parametrize("key", sorted(SHAPES))
@@ -218,8 +218,8 @@ def test_pose_invariance(key):
     s1 = _random_state(dim, seed=3)
     x1 = sdf.to_world(s1, x_local)
     d1, n1 = _eval(shape, x1, s1)
-    np.testing.assert_allclose(d1, d0, atol=1e-12)
-    np.testing.assert_allclose(n1, sdf.to_world_dir(s1, n0), atol=1e-12)
+    np.testing.assert_allclose(d1, d0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(n1, sdf.to_world_dir(s1, n0), rtol=0, atol=1e-12)
     # Move body and points together by a second rigid motion: d unchanged, n rotated.
     s2 = _random_state(dim, seed=4)
     p2, r2 = s2.position, sdf.rotation_matrix(s2)
@@ -229,8 +229,8 @@ def test_pose_invariance(key):
         orient = s2.orientation + s1.orientation
     s12 = s1.replace(position=p2 + r2 @ s1.position, orientation=orient)
     d2, n2 = _eval(shape, x1 @ r2.T + p2, s12)
-    np.testing.assert_allclose(d2, d1, atol=1e-12)
-    np.testing.assert_allclose(n2, n1 @ r2.T, atol=1e-12)
+    np.testing.assert_allclose(d2, d1, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(n2, n1 @ r2.T, rtol=0, atol=1e-12)
 
 
 def _fd_jacobian(f, z, h=FD_STEP):
@@ -326,7 +326,7 @@ def test_nan_free_gradients_at_degenerate_points(key, x):
     ad = _derivs(shape, state, xs)
     for leaf in jax.tree.leaves((d, n, ad)):
         assert np.all(np.isfinite(leaf))
-    np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, rtol=0, atol=1e-12)
 
 
 def test_float32_in_float32_out():
@@ -339,7 +339,7 @@ def test_float32_in_float32_out():
         assert dn32.dtype == jnp.float32
         dn64 = _dn(shape, jax.tree.map(lambda a: a.astype(jnp.float64), st),
                    x32.astype(jnp.float64))
-        np.testing.assert_allclose(dn32[:, 0], dn64[:, 0], atol=F32_ATOL)
+        np.testing.assert_allclose(dn32[:, 0], dn64[:, 0], rtol=0, atol=F32_ATOL)
         g = _grad_d(shape, st, x32)
         for leaf in jax.tree.leaves(g):
             assert leaf.dtype == jnp.float32 and np.all(np.isfinite(leaf))
@@ -368,13 +368,13 @@ def test_point_velocity_matches_advance(dim):
     xm = sdf.to_world(adv(st, -h), x_local)
     # Central difference of the exact constant-(v, ω) motion: error O(h² |ω|² |r|).
     np.testing.assert_allclose((xp - xm) / (2 * h), sdf.point_velocity(st, x0),
-                               atol=1e-8)
+                               rtol=0, atol=1e-8)
 
 
 def test_advance_quaternion_and_zero_rotation():
     st = _random_state(3, seed=10)
     s1 = sdf.advance(st, 0.3)
-    np.testing.assert_allclose(np.linalg.norm(s1.orientation), 1.0, atol=1e-14)
+    np.testing.assert_allclose(np.linalg.norm(s1.orientation), 1.0, rtol=0, atol=1e-14)
     # Rotation by ω dt about a world axis composes on the left.
     w = np.asarray(st.angular_velocity)
     th = np.linalg.norm(w) * 0.3
@@ -382,18 +382,18 @@ def test_advance_quaternion_and_zero_rotation():
     kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     rod = np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
     np.testing.assert_allclose(sdf.rotation_matrix(s1), rod @ sdf.rotation_matrix(st),
-                               atol=1e-12)
+                               rtol=0, atol=1e-12)
     # ω = 0: identity, and finite (correct) derivatives through quat_exp at 0.
     s0 = st.replace(angular_velocity=jnp.zeros(3))
     np.testing.assert_allclose(sdf.advance(s0, 0.1).orientation, st.orientation,
-                               atol=1e-15)
+                               rtol=0, atol=1e-15)
     jac = jax.jit(jax.jacfwd(lambda w: sdf.advance(st.replace(angular_velocity=w), 0.1)
                              .orientation))(jnp.zeros(3))
     q = st.orientation
     # d/dω (exp(ω dt/2 as pure quaternion) ⊗ q) at 0 = (dt/2) [0; e_i] ⊗ q.
     expected = jnp.stack([0.05 * sdf.quat_mul(jnp.concatenate([jnp.zeros(1), e]), q)
                           for e in jnp.eye(3)], axis=-1)
-    np.testing.assert_allclose(jac, expected, atol=1e-12)
+    np.testing.assert_allclose(jac, expected, rtol=0, atol=1e-12)
 
 
 # ---------------------------------------------------------------------------------------
@@ -460,7 +460,7 @@ def test_mesh_sdf_outside_box_is_no_contact(box_sdf):
     d, n = _eval(box_sdf, x, st)
     np.testing.assert_array_equal(d, sdf.NO_CONTACT_DISTANCE)
     np.testing.assert_allclose(n, sdf.to_world_dir(st, jnp.asarray([[0.0, 1, 0]] * 2)),
-                               atol=1e-12)
+                               rtol=0, atol=1e-12)
     # No gradient of d at all, and n (= R e_y) depends on the orientation only.
     xs = jnp.broadcast_to(x[:1], (N_PTS, 3))
     ad = _derivs(box_sdf, st, xs)
@@ -485,9 +485,9 @@ def test_closest_point_backends_agree():
     pts = _rng(17).uniform(-0.08, 0.17, (500, 3))
     c_t, d_t, _ = sdf._closest_points(mesh, pts, method="trimesh")
     c_j, d_j, tri = sdf._closest_points(mesh, pts, method="jax")
-    np.testing.assert_allclose(d_j, d_t, atol=2e-6)
+    np.testing.assert_allclose(d_j, d_t, rtol=0, atol=2e-6)
     assert np.all(d_j <= d_t + 1e-12)  # never farther than trimesh's answer
-    np.testing.assert_allclose(np.linalg.norm(c_j - pts, axis=1), d_j, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(c_j - pts, axis=1), d_j, rtol=0, atol=1e-12)
 
 
 def test_mesh_sdf_cache_round_trip(box_mesh, tmp_path, monkeypatch):
@@ -522,7 +522,7 @@ def test_mesh_from_stl_file(box_mesh, box_sdf, tmp_path):
     box_mesh.export(path)
     grid = sdf.mesh_sdf_from_file(path, dx=MESH_DX, use_cache=False)
     # STL stores float32 vertices: equal up to that rounding.
-    np.testing.assert_allclose(grid.dist, box_sdf.dist, atol=1e-6)
+    np.testing.assert_allclose(grid.dist, box_sdf.dist, rtol=0, atol=1e-6)
 
 
 def test_default_grid_spacing():
@@ -536,7 +536,7 @@ def test_thin_glass_mesh_and_sdf(tmp_path):
     mesh = sdf.thin_glass_mesh(sections=32, **GLASS_KW)
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
     np.testing.assert_allclose(mesh.bounds, [[-0.06, 0, -0.06], [0.06, 0.15, 0.06]],
-                               atol=1e-12)
+                               rtol=0, atol=1e-12)
     dx = 0.006
     grid = sdf.mesh_sdf(mesh, dx=dx, cache_dir=tmp_path)
     x = jnp.asarray(_rng(16).uniform(-1, 1, (N_MESH, 3)) * np.array([0.07, 0.09, 0.07])
@@ -645,10 +645,10 @@ def test_ellipsoid_sign_and_surface_are_exact():
     shape = sdf.ellipsoid(r)
     y, nrm, _ = _ellipsoid_probe_points(r, N_PTS, 0.0, seed=21)
     d, n = _eval(shape, y)
-    np.testing.assert_allclose(d, 0.0, atol=EXACT_ATOL)  # on the surface: zero
-    np.testing.assert_allclose(n, nrm, atol=EXACT_ATOL)  # the exact outward normal
+    np.testing.assert_allclose(d, 0.0, rtol=0, atol=EXACT_ATOL)  # on the surface: zero
+    np.testing.assert_allclose(n, nrm, rtol=0, atol=EXACT_ATOL)  # the exact outward normal
     grad = jax.vmap(jax.grad(lambda p: sdf.local_sdf(shape, p)[0]))(jnp.asarray(y))
-    np.testing.assert_allclose(grad, nrm, atol=NORMAL_GRAD_ATOL)  # ∇d = n on the surface
+    np.testing.assert_allclose(grad, nrm, rtol=0, atol=NORMAL_GRAD_ATOL)  # ∇d = n on the surface
     for scale, sign in ((0.5, -1), (0.999, -1), (1.001, 1), (3.0, 1)):
         d, _ = _eval(shape, y * scale)
         assert np.all(np.sign(d) == sign), scale
@@ -674,7 +674,7 @@ def test_ellipsoid_error_bounds_vs_exact_distance():
     ratio = np.asarray(_eval(shape, far)[0]) / _ellipsoid_exact(r, far)
     assert np.all((ratio >= ratio_lo) & (ratio <= ratio_hi))
     sph = sdf.ellipsoid([0.1, 0.1, 0.1])  # a sphere: exact
-    np.testing.assert_allclose(_eval(sph, far)[0], _eval(sdf.sphere(0.1), far)[0], atol=EXACT_ATOL)
+    np.testing.assert_allclose(_eval(sph, far)[0], _eval(sdf.sphere(0.1), far)[0], rtol=0, atol=EXACT_ATOL)
 
 
 def test_ellipsoid_gradients_and_centre():
@@ -687,7 +687,7 @@ def test_ellipsoid_gradients_and_centre():
         _check_gradients(shape, state, x)
         centre = jnp.zeros((N_PTS, shape.dim))
         d, n = _eval(shape, centre)
-        np.testing.assert_allclose(d, -min(radii), atol=EXACT_ATOL)
+        np.testing.assert_allclose(d, -min(radii), rtol=0, atol=EXACT_ATOL)
         for leaf in jax.tree.leaves((d, n, _derivs(shape, _identity(shape.dim), centre))):
             assert np.all(np.isfinite(leaf))
     x3 = _sample_points(sdf.ellipsoid(ELLIPSOID_RADII), seed=28)
