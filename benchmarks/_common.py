@@ -11,7 +11,8 @@ from typing import Any, Callable
 
 import softmac_jax
 
-RESULTS = Path(__file__).resolve().parent / "results"
+#: Where results go: ``$SOFTMAC_BENCH_RESULTS`` if set (the suite's runs), else ``benchmarks/results``.
+RESULTS = Path(os.environ.get("SOFTMAC_BENCH_RESULTS") or Path(__file__).resolve().parent / "results")
 
 #: The benchmarks run with the project's XLA:CPU settings (see softmac_jax.runtime);
 #: every result records what was applied in its environment block.
