@@ -278,8 +278,11 @@ def random_sweep(n_examples: int, n_steps: int, kinds=None) -> dict:
         check()
     except AssertionError as e:  # hypothesis re-raises the shrunk minimal example last
         failure = str(e)[:2000]
-    counts = {k: sum(r["outcome"] == k for r in records) for k in ("stable", "rejected", "UNSTABLE")}
-    return dict(n_examples=len(records), counts=counts, minimal_failure=failure,
+    first = next((i for i, r in enumerate(records) if r["outcome"] == "UNSTABLE"), None)
+    explored = records if first is None else records[:first + 1]  # the rest is hypothesis shrinking
+    counts = {k: sum(r["outcome"] == k for r in explored) for k in ("stable", "rejected", "UNSTABLE")}
+    return dict(n_examples=len(explored), n_evaluated=len(records), first_failure_at=first, counts=counts,
+                minimal_failure=failure,
                 rejected_messages=sorted({r["message"].split(";")[0][:120] for r in records
                                           if r["outcome"] == "rejected"}),
                 records=records)
