@@ -137,6 +137,8 @@ def _fig_rows_finite(res: dict) -> dict:
 PARTS = {
     "stability": Part("stability.py", "largest stable dt per material, stiffness sweep, long run, random scenes",
                       figures=_fig_summary),
+    "grad_horizon": Part("grad_horizon.py", "float32 vs float64 gradient against horizon, per material",
+                         figures=_fig_summary, in_quick=False),
     "mpm_validation": Part("mpm_validation.py", "MPM vs analytic/experimental: bar period, hydrostatic, dam break, "
                            "sand", figures=_fig_summary),
     "mpm_throughput": Part("mpm_throughput.py", "MPM substep throughput (JAX vs Taichi/Warp peers)",
