@@ -20,6 +20,8 @@ Registered tasks (scales ``tiny``, ``small``, ``paper``):
   squeeze  two-finger prismatic gripper squeezes plasticine (rigid → MPM)
   pour     free 6-DoF glass driven by wrenches pours liquid into a bowl (rigid → MPM)
   door     elastic soft gripper pulls a hinged door to 45° (MPM → rigid)
+  taco     two rim points of a cloth tortilla fold it over plastic fillings (cloth → MPM)
+  towel    elastic soft gripper pushes a hanging towel into a rotated pose (MPM → cloth)
 """
 
 from __future__ import annotations
@@ -29,9 +31,11 @@ from softmac_jax.tasks.base import SCALES, Task, TaskConfig  # noqa: F401
 from softmac_jax.tasks.door import Door
 from softmac_jax.tasks.pour import Pour
 from softmac_jax.tasks.squeeze import Squeeze
+from softmac_jax.tasks.taco import Taco
+from softmac_jax.tasks.towel import Towel
 
 #: Task classes by name, in the order of the paper's Fig. 7 that is implemented.
-REGISTRY = {cls.name: cls for cls in (Pour, Squeeze, Door)}
+REGISTRY = {cls.name: cls for cls in (Pour, Squeeze, Taco, Door, Towel)}
 
 
 def names() -> tuple:

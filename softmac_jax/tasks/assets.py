@@ -115,6 +115,77 @@ def pose_vertices(vertices, position, orientation) -> np.ndarray:
     """Body-frame vertices (v, 3) placed at ``position`` (3,) with quaternion ``orientation`` (4,)."""
     return np.asarray(vertices, float) @ quat_to_matrix_np(orientation).T + np.asarray(position, float)
 
+# ---------------------------------------------------------------------------
+# Cloth assets (taco, towel)
+# ---------------------------------------------------------------------------
+
+
+def sample_cylinder_axis_random(center, radius: float, half_length: float, axis: int, n: int, seed: int = 0):
+    """(x (n, 3), vol (n,)) uniform random particles in a cylinder whose axis is world axis ``axis`` [m]."""
+    rng = np.random.default_rng(seed)
+    r = radius * np.sqrt(rng.uniform(0.0, 1.0, n))
+    phi = rng.uniform(0.0, 2 * np.pi, n)
+    t = rng.uniform(-half_length, half_length, n)
+    u, w = [k for k in range(3) if k != int(axis)]
+    x = np.zeros((int(n), 3))
+    x[:, int(axis)] = t
+    x[:, u] = r * np.cos(phi)
+    x[:, w] = r * np.sin(phi)
+    x += np.asarray(center, float)
+    return x, np.full(int(n), np.pi * radius**2 * 2 * half_length / int(n))
+
+
+def hex_disc_ring_start(ring: int) -> int:
+    """Index of the first vertex (on +z) of ring ``ring`` >= 1 of ``mesh.hex_disc``."""
+    return 1 + 3 * ring * (ring - 1)
+
+
+def hex_disc_rim_points(n_rings: int) -> dict:
+    """Rim vertex indices of ``mesh.hex_disc(n_rings)`` on the +z, +x, −z, −x axes (n_rings even).
+
+    For the taco's 8 rings: {"+z": 169, "+x": 181, "-z": 193, "-x": 205}.
+    """
+    if n_rings < 2 or n_rings % 2:
+        raise ValueError(f"n_rings: must be even and >= 2 (rim vertices on the x axis), got {n_rings}")
+    s = hex_disc_ring_start(n_rings)
+    return {"+z": s, "+x": s + 3 * n_rings // 2, "-z": s + 3 * n_rings, "-x": s + 9 * n_rings // 2}
+
+
+def hex_disc_centre_line(n_rings: int) -> tuple:
+    """Vertices of ``mesh.hex_disc(n_rings)`` on its z axis (x = 0): the centre and every ring's ±z vertex."""
+    out = [0]
+    for r in range(1, int(n_rings) + 1):
+        s = hex_disc_ring_start(r)
+        out += [s, s + 3 * r]
+    return tuple(sorted(out))
+
+
+def tortilla_mesh(n_rings: int = 8, radius: float = 1.5, center=(2.5, 2.0, 2.5)):
+    """The taco's tortilla: a horizontal ``mesh.hex_disc`` of ``n_rings`` rings scaled to ``radius`` [m], centred.
+
+    The reference's: 8 rings of spacing 0.125 (radius 1) scaled ×1.5 and
+    translated to (2.5, 2.0, 2.5): 217 vertices, 384 faces.
+    """
+    from softmac_jax import mesh
+
+    return mesh.hex_disc(int(n_rings), 1.0 / int(n_rings)).transformed(float(radius), center)
+
+
+def towel_mesh(n: int = 12, size: float = 0.5, top_left=(0.25, 0.72, 0.42)):
+    """The push-towel task's towel: an ``n × n`` ``mesh.grid`` hanging in the x–y plane (normal +z) [m].
+
+    Row 0 is the top edge at ``top_left[1]``; vertices 0 and n − 1 are the top
+    corners (the attachments).  The sheet spans x ∈ [x0, x0 + size],
+    y ∈ [y0 − size, y0] at z = top_left[2] (flat; the task drapes it).
+    """
+    from softmac_jax import mesh
+
+    m = mesh.grid(int(n), int(n), size=(float(size), float(size)), plane="xy")
+    x0, y0, z0 = (float(c) for c in top_left)
+    return m.transformed(1.0, (x0, y0 - float(size), z0))
+
 
 __all__ = ["sample_box_random", "sample_cylinder_random", "grid_around", "shape_mesh", "quat_to_matrix_np",
-           "pose_vertices"]
+           "pose_vertices",
+           "sample_cylinder_axis_random", "hex_disc_ring_start", "hex_disc_rim_points", "hex_disc_centre_line",
+           "tortilla_mesh", "towel_mesh"]
