@@ -13,14 +13,17 @@ topology and dtype compiles once for the whole module.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import re
 from pathlib import Path
 
+import chex
 import numpy as np
 import pytest
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 
 mujoco = pytest.importorskip("mujoco")
@@ -35,8 +38,17 @@ MODELS_DIR = Path(mjcf.model_path("panda")).parent  # the package's models (pack
 QACC_TOL = {"float64": 1e-10, "float32": 1e-4}  # issue 4; float64 is rounding-limited (~1e-14 seen)
 KIN_TOL = {"float64": 1e-12, "float32": 1e-5}  # poses: a few float32 ulps through a 10-link chain
 TRAJ_TOL = 1e-9  # 1000 steps of float64 rounding (1e-14 seen)
-GRAD_TOL = 1e-4  # central differences in float64 with eps 1e-6 (truncation ~1e-10)
+# Directional derivatives vs central differences in float64 with eps 1e-6, relative
+# to |fd| plus the difference's round-off floor FD_NOISE / eps.
+GRAD_TOL = 1e-6
 FD_EPS = 1e-6
+# Parameter gradients, one component at a time: the step is FD_EPS * max(|theta_i|,
+# PARAM_STEP_FLOOR) (relative: the door's hinge inertia is 7.8e-6 kg m^2, where an
+# absolute 1e-6 step errs by 1.6e-2), the tolerance PARAM_RTOL |fd_i| + FD_NOISE
+# max(|loss|, 1) / step_i (loss round-off ~50 eps over the 20-step sums).
+PARAM_STEP_FLOOR = 1e-2
+PARAM_RTOL = 1e-5
+FD_NOISE = 1e-14
 TASK_MODELS = ("glass", "gripper", "door", "panda")
 # The tests' programs are tiny: compile them fast (XLA:CPU LLVM at -O0).
 FAST = dict(compiler_options={"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True})
@@ -317,8 +329,9 @@ def _check_directional_derivatives(model, args, weights, rng, which=(1, 2, 3, 4)
     """AD directional derivatives vs central differences for args[k], k in which
     (args = [params, ctrl, wrench, q0, qd0])."""
     args = [args[0]] + [np.asarray(a) for a in args[1:]]  # host arithmetic below: no eager compiles
-    _, grads = _loss_and_grad(args[0], model, *args[1:], weights)
+    value, grads = _loss_and_grad(args[0], model, *args[1:], weights)
     grads = jax.device_get(grads)
+    floor = FD_NOISE * max(abs(float(value)), 1.0) / FD_EPS
 
     def loss(a):
         return float(_loss_and_grad(a[0], model, *a[1:], weights)[0])
@@ -335,8 +348,43 @@ def _check_directional_derivatives(model, args, weights, rng, which=(1, 2, 3, 4)
             minus = [a - FD_EPS * v if i == k else a for i, a in enumerate(args)]
             fd = (loss(plus) - loss(minus)) / (2 * FD_EPS)
             ad = float(np.sum(g * v))
-            assert abs(ad - fd) <= GRAD_TOL * max(abs(fd), float(np.linalg.norm(g))), (k, ad, fd)
+            assert abs(ad - fd) <= GRAD_TOL * abs(fd) + floor, (k, ad, fd)
     return grads
+
+
+def _check_param_gradients(model, args, weights):
+    """Every component of every ArticulatedParams leaf: AD vs central differences
+    (step and tolerance per component, see PARAM_RTOL), through the compiled
+    _loss_and_grad.  Returns {leaf name: max |gradient|} so that a caller can
+    check which groups took part."""
+    args = [args[0]] + [np.asarray(a) for a in args[1:]]
+    value, grads = _loss_and_grad(args[0], model, *args[1:], weights)
+    flat, unravel = jax.flatten_util.ravel_pytree(args[0])
+    flat, g_flat = np.asarray(flat), np.asarray(jax.flatten_util.ravel_pytree(grads[0])[0])
+    names = np.concatenate([[f.name] * np.size(getattr(args[0], f.name)) for f in dataclasses.fields(args[0])])
+    assert len(names) == len(flat)  # ravel_pytree follows the field order
+    h = FD_EPS * np.maximum(np.abs(flat), PARAM_STEP_FLOOR)
+    vals = np.zeros((2, len(flat)))
+    for i in range(len(flat)):
+        for k, sgn in enumerate((1.0, -1.0)):
+            t = flat.copy()
+            t[i] += sgn * h[i]
+            vals[k, i] = float(_loss_and_grad(unravel(t), model, *args[1:], weights)[0])
+    fd = (vals[0] - vals[1]) / (2 * h)
+    tol = PARAM_RTOL * np.abs(fd) + FD_NOISE * max(abs(float(value)), 1.0) / h
+    bad = np.abs(g_flat - fd) > tol
+    assert not bad.any(), [(n, g, f) for n, g, f in zip(names[bad], g_flat[bad], fd[bad])]
+    return {str(n): float(np.abs(g_flat[names == n]).max()) for n in dict.fromkeys(names)}
+
+
+# Parameter groups whose gradients the per-component check sees non-zero (pose,
+# joint axis, damping, armature, stiffness, actuator gains, gravity on the
+# gripper; inertia and the limit parameters on the door in its stop).
+GRIPPER_GROUPS = ("body_quat", "body_mass", "jnt_axis", "jnt_stiffness", "dof_damping", "dof_armature",
+                  "actuator_gear", "actuator_gain", "actuator_bias", "gravity", "dt")
+DOOR_GROUPS = ("body_inertia", "jnt_axis", "jnt_stiffness", "jnt_range", "jnt_limit_timeconst",
+               "jnt_limit_dampratio", "jnt_limit_stiffness", "jnt_limit_damping", "jnt_limit_width",
+               "dof_damping", "dof_armature", "dt")
 
 
 @pytest.mark.parametrize("name", ("glass", "gripper", "panda"))  # door: test_gradient_through_active_limit
@@ -356,6 +404,10 @@ def test_gradients_vs_finite_differences(name):
     grads = _check_directional_derivatives(model, args, weights, rng)
     for leaf in jax.tree.leaves(grads[0]):
         assert np.all(np.isfinite(leaf))
+    if name == "gripper":  # the small model: every parameter component vs FD
+        seen = _check_param_gradients(model, args, weights)
+        for group in GRIPPER_GROUPS:  # ... and these groups did take part
+            assert seen[group] > 0, group
 
 
 def test_mass_gradient_identifies_parameters():
@@ -434,7 +486,8 @@ def test_door_rests_in_soft_stop(integrator):
 
 def test_gradient_through_active_limit():
     """The door hits its stop during the rollout: gradients are finite and
-    match central differences; a stiffer stop means less penetration."""
+    match central differences (inputs along random directions, every parameter
+    component, the limit parameters included); a stiffer stop means less penetration."""
     model = _door_with_stop("euler")
     rng = np.random.default_rng(5)
     t_steps = GRAD_STEPS
@@ -449,6 +502,9 @@ def test_gradient_through_active_limit():
     _check_directional_derivatives(model, args, weights, rng, which=(2, 3, 4), n_dir=3)
     for leaf in jax.tree.leaves(grads[0]):
         assert np.all(np.isfinite(leaf))
+    seen = _check_param_gradients(model, args, weights)  # every parameter component vs FD
+    for group in DOOR_GROUPS:
+        assert seen[group] > 0, group
     assert float(grads[0].jnt_limit_stiffness[0]) < 0
     assert float(grads[0].jnt_limit_timeconst[0]) > 0
 
