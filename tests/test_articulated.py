@@ -50,7 +50,11 @@ PARAM_STEP_FLOOR = 1e-2
 PARAM_RTOL = 1e-5
 FD_NOISE = 1e-14
 TASK_MODELS = ("glass", "gripper", "door", "panda")
-# The tests' programs are tiny: compile them fast (XLA:CPU LLVM at -O0).
+# The comparisons with MuJoCo (_probe, _rollout) compile at XLA's default level, as
+# users get it.  Programs checked only against themselves (gradients vs central
+# differences of the same compiled loss, the rollout contract's equalities, the
+# energy drift) compile at LLVM -O0, where they build 3-6x faster: a miscompiled
+# derivative there fails its FD check rather than hiding.
 FAST = dict(compiler_options={"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True})
 N_SAMPLES = 6
 
@@ -186,7 +190,7 @@ def _probe_one(model, q, qd, u, w):
     )
 
 
-_probe = jax.jit(jax.vmap(_probe_one, in_axes=(None, 0, 0, 0, 0)), **FAST)
+_probe = jax.jit(jax.vmap(_probe_one, in_axes=(None, 0, 0, 0, 0)))
 
 
 def _rel(a, b):
@@ -282,7 +286,7 @@ def _states(s):
     return s
 
 
-_rollout = jax.jit(functools.partial(art.rollout, observe=_states), **FAST)
+_rollout = jax.jit(functools.partial(art.rollout, observe=_states))
 
 
 @pytest.mark.parametrize("name", TASK_MODELS)
