@@ -1,7 +1,8 @@
 """The cloth as a collider of the MPM contact stage (SoftMAC §III-D, two-way coupling).
 
 :class:`ClothCollider` implements the collider protocol of :mod:`softmac_jax.contact`
-(``contact_query``, ``contact_forecast_query``, ``contact_reaction``) for a triangle
+(``contact_query``, ``contact_query_particles``, ``contact_forecast_query``,
+``contact_reaction``) for a triangle
 mesh cloth whose penetration state is traced by :mod:`softmac_jax.tracing`, so the
 GRID, PARTICLE and FORECAST models all take it like a rigid collider::
 

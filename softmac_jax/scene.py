@@ -12,7 +12,8 @@ One coupled step (SoftMAC eqs. 7–8) of length ``K · mpm.dt``::
    torque, each about the collider's reference point);
 3. each articulated system takes one ``articulated.step`` with its action, the
    user's wrench and the averaged reactions moved to its links' centres of mass
-   (``articulated.geom_wrenches_to_f_ext``); each cloth one ``cloth.step``.
+   (``articulated.geom_wrenches_to_f_ext``); each cloth one ``cloth.step``, a
+   contacting cloth with its averaged vertex reactions as ``f_ext``.
 
 Within the K substeps the manipulators are either held at their start-of-step pose
 (``pose_mode="hold"``, what the SoftMAC reference code does) or advanced
@@ -29,12 +30,20 @@ between particles and bodies in both modes.
 scaling, and the torque is kept whole (the reference code applies one force at
 one point and drops the torque component parallel to it).
 
+Cloth contact (``build(..., cloth_contact=...)``, :class:`ClothContact` per cloth):
+each contacting cloth is a ``cloth_collider.ClothCollider`` (a traced mesh,
+``tracing``) appended after the rigid colliders.  Within a step it is held at its
+start-of-step positions and velocities; after every substep its penetration state
+is traced (``cloth_collider.substep_update``); its reaction, (n_vertices, 3) vertex
+forces [N] averaged over the K substeps, is the cloth's ``f_ext`` (no other load is
+added to it); after the cloth step the tracing follows the moved mesh
+(``cloth_collider.after_cloth_step``).  ``SceneState.cloth_contact`` carries the
+tracing states; ``cloth_collider.crossed`` / ``flags`` read them.
+
 What a scene does not have is skipped at trace time (Python ``if`` on static
-structure): no articulated geom and no static collider means no contact pass
-(plain ``mpm.step`` substeps); no cloth means no cloth code; a single material is
-``mpm``'s own business.  Cloth is stepped without MPM contact for now; cloth
-colliders will join the collider tuple of :func:`colliders` (their reactions
-become the cloth's ``f_ext``).
+structure): no articulated geom, no static collider and no contacting cloth means
+no contact pass (plain ``mpm.step`` substeps); no cloth contact means no tracing
+code; no cloth means no cloth code; a single material is ``mpm``'s own business.
 
 Actions (:class:`SceneAction`, one entry per kind, None: none):
 
@@ -52,8 +61,9 @@ Friction is single-sourced: a link geom's μ is ``ArticulatedParams.geom_frictio
 (from the MJCF or the builder), a static collider's is its ``sdf.Collider.friction``.
 The scene stores only the per-body contact threshold d̂ and softness β
 (:class:`BodyContact`); the contact model and its stiffness / α are the scene's one
-``contact.ContactConfig``.  :func:`get_params` / :func:`apply_params` cover every
-one of these numbers (:class:`SceneParams`).
+``contact.ContactConfig``.  A contacting cloth's μ, d̂ and β are its collider's
+(:class:`ClothContactParams`).  :func:`get_params` / :func:`apply_params` cover
+every one of these numbers (:class:`SceneParams`).
 
 Torque reference points: contact reactions are about each collider's
 ``ColliderState.position`` (a geom's world origin), ``SceneAction.wrench`` and
