@@ -41,7 +41,9 @@ def _block_model(n_grid=16, lo=(0.35, 0.30), hi=(0.60, 0.45), per_cell=2, E=2e3,
 
 N_GRAD_STEPS = 2
 # The box sits under the block's lower edge, rotated, moving and spinning, so
-# the band, friction, blend and push branches all take part.
+# that some particles are in its band and others not (3 <= band < all:
+# test_scene_is_in_contact); which friction/blend/push case each band particle
+# takes is not asserted.
 BOX_POS = np.array([0.47, 0.20])
 BOX_ANGLE = 0.15
 BOX_V = np.array([0.3, 0.4])
@@ -187,12 +189,32 @@ def test_reaction_balances_particle_momentum(kind, n_col):
         np.testing.assert_allclose(float(dL), -float(w[0, 2] * model.dt), rtol=0, atol=MOMENTUM_ATOL)
 
 
+# Two colliders whose bands (3 particles each) do not overlap: each one's force
+# with both present is its force alone to 1.5 % (sphere) / 0.16 % (box) of its
+# size, and the two forces add up to the sum of the forces alone (measured: equal
+# in float64).
+SPLIT_SHARE_RTOL = 0.05
+SPLIT_SUM_RTOL = 1e-12
+
+
 def test_forecast_wrench_shares_split_between_colliders():
-    """Each collider gets a non-zero share; the shares add up (checked above)."""
+    """The falling block pushes both colliders down; with disjoint bands each
+    collider's share is about the force it gets alone, and the shares sum to the
+    forces alone (the balance with the particles: test_reaction_balances_*)."""
     model, s, cols, css = _momentum_scene()
-    _, w, _ = _step(model, s, cols, css, contact.ContactConfig.create("forecast"))
-    w = jnp.stack(w)
-    assert float(jnp.linalg.norm(w[0, :2])) > 0 and float(jnp.linalg.norm(w[1, :2])) > 0
+    cfg = contact.ContactConfig.create("forecast", stiffness=5e4)  # the balance test's compilations
+    x = jnp.asarray(s.x)
+    bands = [np.asarray(sdf.collider_sdf(c, cs, x)[0] < c.d_hat) for c, cs in zip(cols, css)]
+    assert bands[0].sum() >= 3 and bands[1].sum() >= 3 and not np.any(bands[0] & bands[1])
+    w = np.asarray(jnp.stack(_step(model, s, cols, css, cfg)[1]))
+    alone = np.concatenate([np.asarray(jnp.stack(_step(model, s, cols[k:k + 1], css[k:k + 1], cfg)[1]))
+                            for k in range(2)])
+    assert np.all(w[:, 1] < 0), w  # both pushed down
+    for k in range(2):
+        f, f1 = w[k, :2], alone[k, :2]
+        assert np.linalg.norm(f - f1) <= SPLIT_SHARE_RTOL * np.linalg.norm(f1), (k, f, f1)
+    total, total1 = w[:, :2].sum(0), alone[:, :2].sum(0)
+    assert np.linalg.norm(total - total1) <= SPLIT_SUM_RTOL * np.linalg.norm(total1), (total, total1)
 
 
 @pytest.mark.parametrize("n,p,size", [(14300, 0.06, 3575), (1000, 0.5, 300), (64, 1.0, 64), (200, 0.0, 10)])
@@ -207,10 +229,10 @@ def test_compact_equals_nonzero(n, p, size):
     np.testing.assert_array_equal(got, ref)
 
 
-@pytest.mark.parametrize("capacity", [0.25])  # buffers 2, 4, 8, 15 for 3 band particles: the second is taken
+@pytest.mark.parametrize("capacity", [0.25])  # buffers 2, 4, 8, 15 for 3 band particles: the second is taken (asserted)
 def test_band_buffer_tiers_equal_all_particle_forecast(monkeypatch, capacity):
-    """With several band buffer sizes (down to 1/8 of the largest), whichever the
-    switch picks (or the all-particle fallback) gives the all-particle result."""
+    """With several band buffer sizes (down to 1/8 of the largest), the buffer the
+    switch picks (the second, asserted) gives the all-particle result."""
     monkeypatch.setattr(contact, "BAND_MIN_BUFFER", 1)
     model, s, cols, css = _momentum_scene()
     n = model.n_particles
@@ -220,7 +242,17 @@ def test_band_buffer_tiers_equal_all_particle_forecast(monkeypatch, capacity):
     s_a, w_a, _ = _step(model, s, cols[:1], css[:1],
                         contact.ContactConfig.create("forecast", band_capacity=0.0, diagnostics=True))
     cfg = contact.ContactConfig.create("forecast", band_capacity=capacity)
-    s_b, w_b, _ = jax.jit(lambda st: contact.step_with_info(model, st, cols[:1], css[:1], cfg))(s)
+    tiers = []  # the lax.switch index the forecast traced, returned with the step
+    switch = jax.lax.switch
+
+    def recording_switch(index, branches, *args):
+        tiers.append(index)
+        return switch(index, branches, *args)
+
+    monkeypatch.setattr(jax.lax, "switch", recording_switch)
+    (s_b, w_b, _), tier = jax.jit(lambda st: (contact.step_with_info(model, st, cols[:1], css[:1], cfg), tiers[-1]))(s)
+    monkeypatch.setattr(jax.lax, "switch", switch)
+    assert len(tiers) == 1 and int(tier) == 1, (sizes, int(tier))  # 3 band particles: the 4-particle buffer
     np.testing.assert_allclose(np.asarray(s_b.v), np.asarray(s_a.v), rtol=0, atol=1e-13)
     np.testing.assert_allclose(np.asarray(w_b), np.asarray(w_a), rtol=1e-12, atol=1e-9)
 
@@ -587,7 +619,7 @@ def _run_substeps(model, state, col, cs, cfg, n, observe):
     return jax.jit(lambda s: jax.lax.scan(sub, s, None, length=n))(state)
 
 
-# Reduced Table II: n_grid 64, wall 2 cells, 2 x 2 particles per cell, 60 frames
+# Reduced Table II: n_grid 64, wall 2 cells, 2 x 2 particles per cell, 40 frames
 # of 4 substeps shaken at 2 m/s (the first reversal, at frame 25, included).  Penetration depth allowed for forecast (the
 # one-step correction leaves particles a fraction of a cell inside).
 RING_DEPTH_MAX = 0.25 / 64
