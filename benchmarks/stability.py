@@ -202,8 +202,7 @@ def long_run(n_steps: int, every: int = 1000) -> dict:
     # elastic energy is not counted: the bound is kinetic + gravitational <= its start value + the
     # elastic energy the block can store, which is small; a blow-up exceeds it by orders of magnitude.
     return dict(material="elastic", n_steps=n_steps, dt=float(model.dt), finite=finite, energy_start=e0,
-                energy_max=max(es), energy_end=es[-1], energy_max_over_start=(max(es) - min(es + [e0]))
-                / max(abs(e0 - min(es + [e0])), 1e-30), stable=finite and max(es) <= e0 + 1e-3 * abs(e0))
+                energy_max=max(es), energy_end=es[-1], energy_max_over_start=max(es) / e0, stable=finite and max(es) <= e0 + 1e-3 * abs(e0))
 
 
 def random_sweep(n_examples: int, n_steps: int, kinds=None) -> dict:
