@@ -52,6 +52,7 @@ FREEFALL_RTOL32 = 1e-5
 # ... and what a coarse float32 empty-node threshold (1e-3 of a particle mass,
 # the pitfalls.md value) allows: measured 2.7e-4 (fringe-node momentum dropped).
 FREEFALL_RTOL32_DROPPED = 1e-3
+FREEFALL_LAG32_MIN = 1e-4  # ... and that the lag shows (the default threshold: 6.9e-8)
 # Gradients vs central finite differences, float64, relative to |FD|.
 GRAD_RTOL = 1e-5
 # Checkpointed vs plain reverse mode: same arithmetic, reordered by XLA only.
@@ -323,12 +324,9 @@ def _check_freefall(model, state, s, n, rtol):
     got = com(s.x)
     err = np.max(np.abs(got - ref)) / np.max(np.abs(got))
     assert err <= rtol, err
-    # Against the continuous g t^2 / 2 it differs by exactly g dt t / 2 (by design).
-    t = n * dt
-    cont = x0 + vcm0 * t + 0.5 * g * t * t
-    np.testing.assert_allclose(ref - cont, 0.5 * g * dt * t, rtol=1e-9, atol=1e-15)
-    assert np.max(np.abs((got - cont) - 0.5 * g * dt * t)) <= rtol * np.max(np.abs(got))
-    return err
+    # (The recurrence is the continuous x0 + v0 t + g t^2 / 2 plus g dt t / 2: the
+    # check above is the check against the continuous motion with that offset.)
+    return err, got - ref
 
 
 def test_free_fall_matches_symplectic_euler_2d():
@@ -366,12 +364,15 @@ def freefall32():
 def test_free_fall_float32_coarse_threshold(freefall32):
     """With a coarse float32 empty-node threshold (1e-3 of the mean particle
     mass) fringe nodes lose their momentum and gravity: the centre of mass lags
-    the recurrence by ~3e-4 relative (COM velocity ~0.3 % low after 0.1 s)."""
+    the recurrence (falls less) by ~3e-4 relative, where the default threshold
+    gives 7e-8 (test_free_fall_float32_recurrence)."""
     model, s0, _ = freefall32
     model = model.replace(empty_mass_ratio=1e-3)  # static: a new compilation, forward only
     final, _ = _fwd32(model, s0, jnp.zeros((T32, N_KINDS, 2), jnp.float32), jnp.int32(T32))
     assert final.x.dtype == jnp.float32
-    _check_freefall(model, s0, final, T32, FREEFALL_RTOL32_DROPPED)
+    err, lag = _check_freefall(model, s0, final, T32, FREEFALL_RTOL32_DROPPED)
+    assert err >= FREEFALL_LAG32_MIN, err  # the lag is there ...
+    assert lag[1] > 0, lag  # ... and the centre of mass is above the recurrence (gravity lost)
 
 
 def test_free_fall_float32_recurrence(freefall32):
@@ -572,9 +573,14 @@ def test_stress_cfl_limit(case):
         acts = np.zeros((T32, N_KINDS, 2))
         acts[:, :, 1] = -50.0 * 1e3 * VOL2 * 9.8  # 50 g on every particle, into the floor
     model = _model2(materials=mats, x=x, dt=dt, particle_v=v, dtype=np.float32)
-    for k, spec in enumerate(mats):  # really at the limit
-        c = mpm.wave_speed(spec["kind"], spec["E"], spec["nu"], spec["rho"])
+    for spec in mats:  # really at the limit: c from the bulk and shear moduli K, G
+        E, nu, rho = spec["E"], spec["nu"], spec["rho"]
+        K, G = E / (3 * (1 - 2 * nu)), E / (2 * (1 + nu))
+        c = np.sqrt((K - 2 * G / 3 if spec["kind"] == Material.LIQUID else K + 4 * G / 3) / rho)
         assert 0.49 < c * dt / DX2 <= 0.5
+        assert mpm.wave_speed(spec["kind"], E, nu, rho) == pytest.approx(c, rel=1e-12)
+    with pytest.raises(ValueError, match="dt: CFL number"):  # make_model's own CFL check agrees
+        _model2(materials=mats, x=x, dt=1.02 * dt, dtype=np.float32)
     (val, (final, _)), grads = _run_f32(model, x, v, 300, F0=F0, actions=acts)
     rep = mpm.check_state(model, final)
     assert rep["finite"], rep

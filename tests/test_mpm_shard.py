@@ -25,7 +25,7 @@ from softmac_jax.mpm import Material
 N_STEPS = 20
 # Sharded vs unsharded: the same arithmetic but the grid is summed in another
 # order (two partial grids, then their sum): float64 round-off, amplified a
-# little by 50 substeps of elastic dynamics.
+# little by N_STEPS = 20 substeps of elastic dynamics.
 STATE_ATOL = 1e-12
 GRAD_RTOL = 1e-10
 

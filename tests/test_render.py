@@ -299,6 +299,12 @@ def test_accepts_jax_arrays_and_supersampling():
     aa = R.render_frame(x, material_ids=mid, radius=0.02, camera=cam, size=(40, 50),
                         ssaa=2)
     assert aa.shape == (40, 50, 3) and aa.dtype == np.uint8
+    # ssaa=2 is the 80 x 100 frame averaged over 2 x 2 blocks in linear light
+    # (that frame is rounded to 8 bits before the average here: 1 level allowed)
+    big = R.render_frame(x, material_ids=mid, radius=0.02, camera=cam, size=(80, 100))
+    lin = R._to_linear(big / 255.0).reshape(40, 2, 50, 2, 3).mean(axis=(1, 3))
+    np.testing.assert_allclose(aa.astype(int), _srgb_u8(lin), rtol=0, atol=1)
+    assert np.mean(np.any(np.abs(aa.astype(int) - ref) > 1, -1)) > 0.05  # and it did smooth the edges
 
 
 def test_write_gif_frame_count_and_size(tmp_path):
