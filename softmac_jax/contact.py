@@ -424,8 +424,16 @@ def scatter(model: mpm.Model, st: mpm.Stencil, r: jax.Array) -> jax.Array:
     return g.reshape(model.n_nodes, k)
 
 
-def _inv_mass(mass):
-    return jnp.where(mass > 0, 1.0 / jnp.where(mass > 0, mass, 1.0), 0.0)[:, None]
+def _inv_mass(model, mass, shards):
+    """(n_nodes, 1) 1 / m_i on non-empty nodes, 0 on empty ones (``mpm.empty_node_mass``).
+
+    A node lighter than the threshold (a particle's far stencil corner: a product
+    of three small weights) would otherwise overflow ``-1 / m_i²`` in the
+    backward pass of float32 (inf · 0 = NaN gradients); ``mpm`` gives such a node
+    no velocity, so it gets no correction either.
+    """
+    active = mass > mpm.empty_node_mass(model, mass.dtype, mpm.mean_particle_mass(model, shards))
+    return jnp.where(active, 1.0 / jnp.where(active, mass, 1.0), 0.0)[:, None]
 
 
 # ---------------------------------------------------------------------------
@@ -642,7 +650,7 @@ def _forecast_one_step(model, state, st, v_hat, mass, colliders, cstates, config
         out = full()
     alpha = jnp.asarray(config.alpha, v_hat.dtype)
     Wr = shards.psum(out["Wr"])
-    delta = -alpha * _inv_mass(mass) * Wr if config.normalize else -alpha * Wr
+    delta = -alpha * _inv_mass(model, mass, shards) * Wr if config.normalize else -alpha * Wr
     v = v_hat + delta
     aux = {}
     if config.diagnostics:
@@ -670,7 +678,7 @@ def _correct(model, st, v_hat, v_init, v_tgt, mass, config: ContactConfig, shard
     if config.normalize:
         m_p = mpm.particle_mass(model)[:, None]
         Wr = lambda r: shards.psum(scatter(model, st, m_p * r))  # noqa: E731
-        D = _inv_mass(mass)
+        D = _inv_mass(model, mass, shards)
     else:
         Wr = lambda r: shards.psum(scatter(model, st, r))  # noqa: E731
         D = 1.0

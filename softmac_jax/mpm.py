@@ -837,6 +837,21 @@ def node_position(model: Model, dtype=None) -> jax.Array:
     return node_index(model).astype(dtype) * model.dx + jnp.asarray(model.origin, dtype)
 
 
+def empty_node_mass(model: Model, dtype, mean_mass: Optional[jax.Array] = None) -> jax.Array:
+    """() node mass [kg] at or below which a node is empty (no velocity, no correction).
+
+    ``EMPTY_NODE_MASS_RATIO`` for ``dtype``'s width (or ``model.empty_mass_ratio``)
+    times the mean particle mass ``mean_mass`` (default: that of the model's
+    particles).  Every division by a node mass (here and in ``contact``) is
+    guarded by it: below it, ``1 / m_i`` and its derivative ``-1 / m_i²``
+    overflow float32 (the derivative at m_i < 2e-19 kg).
+    """
+    ratio = model.empty_mass_ratio
+    if ratio is None:
+        ratio = EMPTY_NODE_MASS_RATIO[32 if jnp.finfo(dtype).bits <= 32 else 64]
+    return ratio * (jnp.mean(particle_mass(model)) if mean_mass is None else mean_mass)
+
+
 def grid_momentum_to_velocity(model: Model, grid: jax.Array, mean_mass: Optional[jax.Array] = None):
     """v_i = p_i / m_i + dt g on nodes with mass; zero on empty nodes.
 
@@ -849,11 +864,7 @@ def grid_momentum_to_velocity(model: Model, grid: jax.Array, mean_mass: Optional
     """
     d = model.dim
     mass = grid[:, d]
-    ratio = model.empty_mass_ratio
-    if ratio is None:
-        ratio = EMPTY_NODE_MASS_RATIO[32 if jnp.finfo(grid.dtype).bits <= 32 else 64]
-    thresh = ratio * (jnp.mean(particle_mass(model)) if mean_mass is None else mean_mass)
-    active = mass > thresh
+    active = mass > empty_node_mass(model, grid.dtype, mean_mass)
     inv = jnp.where(active, 1.0 / jnp.where(active, mass, 1.0), 0.0)
     v = grid[:, :d] * inv[:, None]
     v = v + jnp.where(active[:, None], model.dt * model.gravity, 0.0)
