@@ -103,7 +103,7 @@ def test_taco_projection_over_segments_keeps_every_step_inside():
     delta = rng.normal(0.0, 0.1, (20, 2, 2))
     proj = project_increments(jnp.asarray(delta), n, 0.08, RADIUS)
     off = np.cumsum(np.repeat(np.asarray(proj), n, 0), 0)
-    np.testing.assert_allclose(off[n - 1::n], _reference_projection(np.repeat(delta, 1, 0) * n, 0.08 * n, RADIUS),
+    np.testing.assert_allclose(off[n - 1::n], _reference_projection(delta * n, 0.08 * n, RADIUS),
                                rtol=0, atol=1e-12)
     assert np.all(np.abs(off[..., 1]) <= RADIUS + 1e-12)
     assert np.all(off[:, 0, 0] <= np.sqrt(RADIUS**2 - off[:, 0, 1] ** 2) - RADIUS + 1e-12)
@@ -131,8 +131,10 @@ def test_tiny_target_is_a_finite_coupled_run(tiny):
     assert float(final.cloths[0].n_unconverged) == 0
     if task.name == "taco":
         np.testing.assert_array_equal(np.asarray(target["x"]), np.asarray(final.mpm.x))
-        # the fillings rose with the folding cloth (sticky contact): their top moved up
-        assert float(np.max(final.mpm.x[:, 1])) > float(np.max(task.state0.mpm.x[:, 1])) + 1e-3
+        # the folding cloth carried fillings upward (sticky contact): against a static run
+        static, _ = task.simulate(task.actions(task.scene, task.init_params()), every=task.n_steps)
+        lift = np.asarray(final.mpm.x[:, 1] - static.mpm.x[:, 1])
+        assert lift.max() > 1e-3, lift.max()
     else:
         np.testing.assert_array_equal(np.asarray(target["cloth_x"]), np.asarray(final.cloths[0].x))
         # the gripper pushed the towel toward -z (gravity alone moves it in the x-y plane only)
