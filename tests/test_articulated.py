@@ -665,16 +665,16 @@ def test_rollout_contract():
         np.testing.assert_allclose(val, ref[0], rtol=1e-14)
         np.testing.assert_allclose(grad, ref[1], rtol=1e-12)
     final, traj = jax.jit(functools.partial(art.rollout, n_steps=4, observe=_states), **FAST)(model, state)
-    assert traj.q.shape == (4, model.n_q)
-    np.testing.assert_array_equal(traj.q[-1], final.q)
+    chex.assert_shape((traj.q, traj.qd), ((4, model.n_q), (4, model.n_v)))
+    chex.assert_trees_all_equal(jax.tree.map(lambda a: a[-1], traj), final)
     with pytest.raises(ValueError, match="n_steps"):
         art.rollout(model, state)
     with pytest.raises(ValueError, match="f_ext"):
         art.rollout(model, state, actions, np.zeros((6, model.n_body, 6)))
     both = jax.jit(lambda mo, s, a: (art.step_with_info(mo, s, a), art.step(mo, s, a)), **FAST)
     (nxt, info), plain = both(model, state, actions[0])
-    np.testing.assert_array_equal(nxt.q, plain.q)
-    assert info.qacc.shape == (model.n_v,)
+    chex.assert_trees_all_equal(nxt, plain)
+    chex.assert_shape(info.qacc, (model.n_v,))
 
 
 def test_no_import_cycle_and_public_names_only():

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import warnings
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -656,7 +657,7 @@ def test_float32_gradient_finite_sparse_128():
 # ===========================================================================
 
 N_CK = 20  # substeps: K = 3 leaves a remainder segment (6 x 3 + 2); sqrt: 4 x 5
-TRACES = {"count": 0}
+CK_POLICIES = ("none", "step", 3, "sqrt")
 
 
 def _ck_scene(E=3e3):
@@ -670,8 +671,9 @@ def _ck_scene(E=3e3):
     return model, jnp.asarray(x), jnp.asarray(v), jnp.asarray(acts)
 
 
+# One trace per checkpoint policy, whatever the values (a retrace raises).
+@chex.assert_max_traces(n=len(CK_POLICIES))
 def _ck_loss(params, v0, acts, model, x0, policy):
-    TRACES["count"] += 1
     model = _with_materials(model, params)
     s = mpm.rollout(model, mpm.init_state(model, x0, v0), acts, checkpoint=policy)[0]
     return jnp.sum(s.x**2) + jnp.sum(s.v * s.v) + jnp.sum(s.F)
@@ -686,7 +688,7 @@ def ck_reference():
     return (model, x, v, acts), _ck_grad(model.materials, v, acts, model, x, policy="none")
 
 
-@pytest.mark.parametrize("policy", ["step", 3, "sqrt"])
+@pytest.mark.parametrize("policy", CK_POLICIES[1:])
 def test_checkpoint_policies_agree(ck_reference, policy):
     (model, x, v, acts), ref = ck_reference
     got = _ck_grad(model.materials, v, acts, model, x, policy=policy)
@@ -700,14 +702,13 @@ def test_second_call_does_not_recompile(ck_reference):
     model rebuilt by make_model) reuse the compiled gradient."""
     (model, x, v, acts), _ = ck_reference
     _ck_grad(model.materials, v, acts, model, x, policy="none")  # compiled by the fixture
-    before, cache_before = TRACES["count"], _ck_grad._cache_size()
+    cache_before = _ck_grad._cache_size()
     model2, x2, v2, acts2 = _ck_scene(E=4e3)
     model2 = model2.replace(dt=model2.dt * 0.5)
     with jax.log_compiles(True):
         g = _ck_grad(model2.materials, 2 * v2, -acts2, model2, x2, policy="none")
         g = _ck_grad(model.materials.replace(E=model.materials.E * 1.1), v, acts, model, x + 1e-3, policy="none")
     assert _finite(g)
-    assert TRACES["count"] == before
     assert _ck_grad._cache_size() == cache_before
 
 
