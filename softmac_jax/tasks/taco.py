@@ -45,7 +45,11 @@ Loss: the Chamfer distance (:func:`~softmac_jax.tasks.losses.chamfer`, means)
 between the fillings and the target, summed over the frames of the last tenth
 of the episode (paper: coupled steps 180, 181, …, 200 = MPM frames 1800, 1810,
 …, 2000, the reference's).  Adam, betas (0.9, 0.999), lr 5e-4 (the
-reference's; small scale larger, for its fewer iterations and longer steps).
+reference's).  The small scale uses lr 4e-3 (its fewer iterations and longer
+steps), betas (0.5, 0.999) and global-norm clipping at 10 before Adam
+(``optax.clip_by_global_norm``): the gradient norm of this scene jumps by
+orders of magnitude between iterations, and with the reference's b1 = 0.9 the
+momentum carried the loss back up after its best iteration (docs/tasks_cloth.md).
 
 Target (made here, cached): the fillings at the end of a forward run of the
 reference's hand-made fold (its "choice 1", which most likely made its target
@@ -159,7 +163,7 @@ class Taco(Task):
         "small": TacoConfig(dtype="float64", dx=DOMAIN / 32, crop=True, n_particles=600, dt=1e-3, substeps=4,
                             E=2000.0, yield_stress=40.0, n_steps=40, steps_per_segment=5, loss_start=36,
                             loss_stride=1, checkpoint="none", max_step=0.08, search_radius=0.15, lr=4e-3,
-                            betas=(0.9, 0.999), iters=20),
+                            betas=(0.5, 0.999), clip_norm=10.0, iters=20),
         "tiny": TacoConfig(dtype="float64", n_rings=4, dx=DOMAIN / 16, crop=True, n_particles=40, dt=1e-3,
                            substeps=2, E=1000.0, yield_stress=40.0, n_steps=4, steps_per_segment=2, loss_start=3,
                            loss_stride=1, checkpoint="none", max_step=0.1, search_radius=0.15, fold_fraction=0.3,
