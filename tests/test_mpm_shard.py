@@ -14,6 +14,7 @@ sharded model is the same model with ``particle_shards=2`` forced (the automatic
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -67,8 +68,7 @@ _grad = jax.jit(jax.grad(_loss, argnums=(0, 1, 2)), static_argnames=("checkpoint
 def test_sharded_rollout_equals_unsharded():
     a = _roll(MODEL1, STATE, ACTIONS)
     b = _roll(MODEL2, STATE, ACTIONS)
-    for name in ("x", "v", "F", "C"):
-        np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=STATE_ATOL, err_msg=name)
+    chex.assert_trees_all_close((b.x, b.v, b.F, b.C), (a.x, a.v, a.F, a.C), rtol=0, atol=STATE_ATOL)
     # the particles did move (the comparison is not of a trivial state)
     assert float(jnp.max(jnp.abs(a.x - STATE.x))) > 1e-4
 
