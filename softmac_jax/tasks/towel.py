@@ -1,4 +1,4 @@
-"""Push towel: an elastic soft gripper driven by particle forces pushes a hanging towel into a rotated pose (MPM → cloth).
+"""Push towel: an elastic soft gripper pushes a hanging towel into a rotated pose (MPM → cloth).
 
 SoftMAC's "push towel" (paper Fig. 7f; the reference's ``soft_cloth/demo_hit``).
 The towel is not actuated: it moves only through the contact forces the soft
