@@ -52,7 +52,7 @@ def _kernel_env() -> dict:
 
 def test_notebooks_present():
     names = {p.name for p in NOTEBOOKS}
-    for want in ("quickstart.ipynb", "rigid_to_mpm.ipynb", "mpm_to_rigid.ipynb", "fit_material.ipynb", "mpm_to_cloth.ipynb"):
+    for want in ("quickstart.ipynb", "rigid_to_mpm.ipynb", "mpm_to_rigid.ipynb", "fit_material.ipynb", "mpm_to_cloth.ipynb", "cloth_to_mpm.ipynb"):
         assert want in names, f"notebooks/{want} missing (have {sorted(names)})"
 
 
