@@ -8,7 +8,8 @@ Commands:
            softmac run TASK [--scale small|paper] [--iters N] [--seed S]
            [--out DIR] [--resume]  (a progress bar with loss, gradient norm
            and s/iter; log.jsonl, loss.png, checkpoint.npz every iteration;
-           Ctrl-C leaves a directory that --resume continues).
+           Ctrl-C leaves a directory that --resume continues; a non-finite
+           loss or gradient stops the run with exit code 3, resumable).
   render   softmac render RUN_DIR: a GIF of the initial and the optimised
            trajectory side by side (RUN_DIR/render.gif).
 """
@@ -183,6 +184,9 @@ def _run_or_render(args) -> int:
             print(f"interrupted after {summary['iterations']} iterations; continue with: softmac run {args.task} "
                   f"--scale {args.scale} --seed {args.seed} --out {out} --resume --iters {iters}", file=sys.stderr)
             return 130
+        if summary.get("stopped"):
+            print(f"softmac run: error: {summary['stopped']}", file=sys.stderr)
+            return 3
         ratio = summary.get("final_over_initial")
         print(f"{args.task} ({args.scale}): loss {summary['initial_loss']:.4g} -> {summary['final_loss']:.4g}"
               + (f" ({ratio:.3f} of the initial)" if ratio is not None else "")

@@ -53,6 +53,9 @@ Deviations from the reference code, and why:
 * Only (a_x, a_z) are variables, instead of zeroing the y gradient.
 * No gradient scaling (see above).
 
+Precision: float32 at every scale.  Its gradient agrees with the float64 one
+to round-off at small scale (docs/tasks.md), and the descent runs in float32.
+
 The small scale crops the grid around the door's sweep (dx = 1/64, the
 reference's spacing), uses 1/5 of the particles, an MPM step of 1.5e-3 s and a
 0.9 s episode (60 segments × 10 steps), loss over its last third.

@@ -55,8 +55,11 @@ Deviations from the reference code, and why:
   not used; Chamfer as a mean (see above).
 * The target is made here by a pose-tracking controller (the reference ships
   an opaque array whose generation is not in the repository).
-* Precision: float32 (see docs/tasks.md for the float32 vs float64 gradient
-  measurement).
+* Precision: float64 at every scale.  The liquid's gradient w.r.t. the
+  torque segments does not survive float32 over the episode (the force
+  segments' does), and Adam normalises each coordinate, so a wrong-signed
+  torque gradient is a wrong step of full size; float64 gives the descent
+  direction (the measurement is in docs/tasks.md).
 
 The small scale crops the grid around glass and bowl (dx = 1/32), uses 1,000
 particles, an MPM step of 2e-3 s and a 1.5 s episode (75 segments × 10 steps).
@@ -180,13 +183,15 @@ class Pour(Task):
     summary = "free 6-DoF glass driven by wrenches pours liquid into a bowl (rigid -> MPM)"
     configs = {
         "paper": PourConfig(n_steps=3000, steps_per_segment=20, loss_start=2000, loss_stride=20, checkpoint=50,
-                            lr=1e-2, lr_torque=3e-3, betas=(0.0, 0.999), iters=20),
+                            lr=1e-2, lr_torque=3e-3, betas=(0.0, 0.999), iters=20, dtype="float64"),
         "small": PourConfig(band_capacity=0.0, dx=1 / 32, crop=True, n_particles=1000, dt=2e-3, n_steps=750,
                             steps_per_segment=10, loss_start=500, loss_stride=10, checkpoint=25, lr=0.25,
-                            lr_torque=0.075, betas=(0.0, 0.999), pose_times=(0.1, 0.5, 0.9), iters=20),
+                            lr_torque=0.075, betas=(0.0, 0.999), pose_times=(0.1, 0.5, 0.9), iters=20,
+                            dtype="float64"),
         "tiny": PourConfig(band_capacity=0.0, dx=1 / 16, crop=True, n_particles=64, dt=2e-3, n_steps=8,
                            steps_per_segment=2, loss_start=4, loss_stride=2, checkpoint="none", lr=4e-2,
-                           lr_torque=1.2e-2, betas=(0.0, 0.999), pose_times=(0.002, 0.008, 0.016), iters=3),
+                           lr_torque=1.2e-2, betas=(0.0, 0.999), pose_times=(0.002, 0.008, 0.016), iters=3,
+                           dtype="float64"),
     }
 
     # -- scene ---------------------------------------------------------------------

@@ -19,7 +19,9 @@ update, so an interrupted run (Ctrl-C, a kill) leaves a directory that
 ``run(..., resume=True)`` continues from the last completed iteration; the
 resumed run computes the same numbers as an uninterrupted one (same compiled
 functions, same inputs).  ``iters`` is the total number of iterations of the
-run, also when resuming.
+run, also when resuming.  A non-finite loss or gradient stops the run before
+that update (the summary's "stopped" message names the iteration), leaving the
+directory resumable at the last finite iterate.
 
 :func:`render` writes ``RUN_DIR/render.gif``: the initial and the optimised
 trajectory side by side (particles and the rigid bodies as shaded meshes).
@@ -178,7 +180,10 @@ def run(task_name: str, scale: str = "small", iters: Optional[int] = None, seed:
         (tests use it to interrupt a run).
     Returns:
       the summary dict (also written to summary.json), with "interrupted": True
-      when a KeyboardInterrupt stopped the run (the directory stays resumable).
+      when a KeyboardInterrupt stopped the run (the directory stays resumable),
+      and "stopped" (a message, else None) when a loss or gradient was not
+      finite: the run stops before that update, its checkpoint and log hold the
+      completed iterations (resumable) and "final_loss" is the last finite loss.
     Raises:
       RunError: bad arguments (nothing is written).
     """
@@ -223,6 +228,7 @@ def run(task_name: str, scale: str = "small", iters: Optional[int] = None, seed:
         meta["iters"] = iters
         (out / "run.json").write_text(json.dumps(meta, indent=1))
     interrupted = False
+    stopped = None
     bar = None
     try:
         from tqdm import tqdm
@@ -233,8 +239,15 @@ def run(task_name: str, scale: str = "small", iters: Optional[int] = None, seed:
             t0 = time.perf_counter()
             loss, grads = task.value_and_grad(params, target)
             gnorm = optax.global_norm(grads)
-            new_params, new_opt = task.update(params, opt_state, grads)
             loss, gnorm = float(loss), float(gnorm)
+            if not (np.isfinite(loss) and np.isfinite(gnorm)):
+                # no update, no checkpoint: the directory holds the last finite iterate
+                what = "loss" if not np.isfinite(loss) else "gradient"
+                stopped = (f"non-finite {what} at iteration {i} (loss {loss}, gradient norm {gnorm}); "
+                           f"stopped before updating: {out} holds the {i} completed iterations "
+                           f"(resume it with --resume, e.g. after changing the precision or the learning rate)")
+                break
+            new_params, new_opt = task.update(params, opt_state, grads)
             jax.block_until_ready(new_params)
             dt = time.perf_counter() - t0
             hist_loss.append(loss)
@@ -256,9 +269,12 @@ def run(task_name: str, scale: str = "small", iters: Optional[int] = None, seed:
             bar.close()
     _plot(out, hist_loss, task_name, scale)
     summary = dict(task=task_name, scale=scale, seed=seed, dtype=dtype_name, iterations=len(hist_loss),
-                   interrupted=interrupted, initial_loss=hist_loss[0] if hist_loss else None,
+                   interrupted=interrupted, stopped=stopped, initial_loss=hist_loss[0] if hist_loss else None,
                    wall_s=round(time.perf_counter() - t_start, 2), load=round(os.getloadavg()[0], 2))
-    if not interrupted:
+    if stopped is not None:
+        summary["final_loss"] = hist_loss[-1] if hist_loss else None
+        (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    elif not interrupted:
         final = float(task.value_and_grad(params, target)[0])
         summary["final_loss"] = final
         if hist_loss:
