@@ -1,11 +1,16 @@
 """Tests of the cloth tasks (softmac_jax.tasks.taco, softmac_jax.tasks.towel).
 
 Gradient tests run at the ``tiny`` scale in float64 (conftest enables x64).  Each
-task's compiled loss-and-gradient is shared by its tests (the FD values reuse it),
-so a task costs one compilation of the gradient and one of the target's forward run.
+task's loss-and-gradient is compiled once and shared by its tests (the FD values
+reuse it), and its forward rollout once (the target run and a static run).  Both are
+checked against themselves (gradient vs central differences of the same compiled
+function), so they compile at LLVM -O0, several times faster to build (as
+tests/test_scene_cloth.py does); ``Task.update`` is the task's own.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +27,7 @@ TASKS = ("taco", "towel")
 PAPER = {"taco": (10000, 200, 5 / 64, 0.4, 800, 217, 384), "towel": (5000, 100, 1 / 64, 0.2, 300, 144, 242)}
 FD_RTOL = 1e-4
 FD_STEP = 1e-5
+FAST = dict(compiler_options={"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True})
 
 
 def test_assets_meshes():
@@ -115,24 +121,31 @@ def test_taco_projection_over_segments_keeps_every_step_inside():
 # ---------------------------------------------------------------------------
 
 
+@functools.partial(jax.jit, **FAST)
+def _rollout(sc, s0, actions):
+    return scene.rollout(sc, s0, actions)[0]
+
+
 @pytest.fixture(scope="module", params=TASKS)
-def tiny(request, tmp_path_factory):
+def tiny(request):
+    """(task, target, loss-and-gradient, forward rollout, target run's final state)."""
     task = tasks.make(request.param, "tiny", dtype="float64")
-    cache = tmp_path_factory.mktemp(f"cache-{request.param}")
-    return task, task.target(cache), cache
+    final = _rollout(task.scene, task.state0, task.target_actions(task.scene))
+    target = {k: task.cast(v) for k, v in task.target_from_state(task.scene, final).items()}
+    vg = jax.jit(jax.value_and_grad(lambda p, t, sc, s0: task.loss(p, t, sc, s0)), **FAST)
+    return task, target, lambda p: vg(p, target, task.scene, task.state0), final
 
 
 def test_tiny_target_is_a_finite_coupled_run(tiny):
     """The target run is finite, its cloth solves converged, and the cloth and particles interacted."""
-    task, target, _ = tiny
-    final, _ = task.simulate(task.target_actions(task.scene), every=task.n_steps)
+    task, target, _, final = tiny
     for leaf in jax.tree.leaves(final):
         assert np.all(np.isfinite(np.asarray(leaf, float)))
     assert float(final.cloths[0].n_unconverged) == 0
     if task.name == "taco":
         np.testing.assert_array_equal(np.asarray(target["x"]), np.asarray(final.mpm.x))
         # the folding cloth carried fillings upward (sticky contact): against a static run
-        static, _ = task.simulate(task.actions(task.scene, task.init_params()), every=task.n_steps)
+        static = _rollout(task.scene, task.state0, task.actions(task.scene, task.init_params()))
         lift = np.asarray(final.mpm.x[:, 1] - static.mpm.x[:, 1])
         assert lift.max() > 1e-3, lift.max()
     else:
@@ -143,39 +156,39 @@ def test_tiny_target_is_a_finite_coupled_run(tiny):
 
 
 def test_tiny_gradient_matches_central_differences(tiny):
-    task, target, _ = tiny
+    task, _, value_and_grad, _ = tiny
     p0 = task.init_params()
     leaves, treedef = jax.tree.flatten(p0)
     rng = np.random.default_rng(3)
     d = jax.tree.unflatten(treedef, [jnp.asarray(rng.normal(size=a.shape)) * (1.0 + jnp.abs(a)) for a in leaves])
     scale = 0.02 if task.name == "taco" else 1.0  # taco: increments of ~2 cm per step
     d = jax.tree.map(lambda a: scale * a, d)
-    loss, g = task.value_and_grad(p0, target)
+    loss, g = value_and_grad(p0)
     slope = sum(float(jnp.vdot(a, b)) for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(d)))
     assert np.isfinite(float(loss)) and abs(slope) > 0, "the tiny scene must have a non-zero gradient"
     shift = lambda s: jax.tree.map(lambda a, b: a + s * FD_STEP * b, p0, d)  # noqa: E731
-    value = lambda p: float(task.value_and_grad(p, target)[0])  # noqa: E731  (no second compilation)
+    value = lambda p: float(value_and_grad(p)[0])  # noqa: E731  (no second compilation)
     fd = (value(shift(1.0)) - value(shift(-1.0))) / (2 * FD_STEP)
     assert abs(fd - slope) <= FD_RTOL * abs(slope), (fd, slope)
 
 
 def test_tiny_iterations_lower_the_loss(tiny):
-    task, target, _ = tiny
+    task, _, value_and_grad, _ = tiny
     params = task.init_params()
     opt_state = task.init_opt_state(params)
     history = []
     for _ in range(3):
-        loss, g = task.value_and_grad(params, target)
+        loss, g = value_and_grad(params)
         history.append(float(loss))
         params, opt_state = task.update(params, opt_state, g)
-    final = float(task.value_and_grad(params, target)[0])
+    final = float(value_and_grad(params)[0])
     assert final < history[0], (history, final)
     if task.name == "taco":  # the update ends with the projection
         np.testing.assert_array_equal(np.asarray(task.project(params)), np.asarray(params))
 
 
 def test_tiny_actions(tiny):
-    task, _, _ = tiny
+    task = tiny[0]
     acts = task.actions(task.scene, task.init_params())
     assert isinstance(acts, scene.SceneAction)
     n = task.config.steps_per_segment
