@@ -739,7 +739,8 @@ def build(mpm_model: mpm.Model, mpm_state: Optional[mpm.State] = None, *,
     for j, cs in enumerate(cloth_states):
         if specs[j] is not None and jnp.shape(cs.x) != (cloths[j].n_vertices, 3):
             raise ValueError(f"cloth_states[{j}].x: expected shape {(cloths[j].n_vertices, 3)}, got {jnp.shape(cs.x)}")
-    ccs = tuple(cloth_col.init_state(cloth_cols[j], cloth_states[j].x, cloth_states[j].v, mpm_state.x, mpm_state.v)
+    # one compiled program per cloth instead of hundreds of eager dispatches (the tracing's grid build)
+    ccs = tuple(jax.jit(cloth_col.init_state)(cloth_cols[j], cloth_states[j].x, cloth_states[j].v, mpm_state.x, mpm_state.v)
                 for j in range(len(cloths)) if cloth_cols[j] is not None)
     scene = Scene(mpm=mpm_model, bodies=bodies, body_contact=pairs, statics=statics,
                   static_states=tuple(static_states), cloths=cloths, cloth_colliders=cloth_cols, contact=config,
