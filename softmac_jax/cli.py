@@ -12,6 +12,8 @@ Commands:
            loss or gradient stops the run with exit code 3, resumable).
   render   softmac render RUN_DIR: a GIF of the initial and the optimised
            trajectory side by side (RUN_DIR/render.gif).
+  bench    the benchmark suite (a source checkout's benchmarks/ folder):
+           softmac bench [--quick] [--only NAME ...] [--out DIR] [--list].
 """
 
 from __future__ import annotations
@@ -144,6 +146,12 @@ def main(argv=None) -> int:
     d.add_argument("--fps", type=float, default=40.0, help="frames per simulated second (default 40)")
     d.add_argument("--size", type=int, default=320, help="image size in pixels (default 320)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
+    b = sub.add_parser("bench", help="run the benchmark suite (JSON + PNG + table; needs a source checkout)",
+                       add_help=False)
+    b.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments of the suite (see softmac bench -h)")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["bench"]:  # everything after "bench" belongs to the suite's own parser
+        return _bench(argv[1:])
     args = parser.parse_args(argv)
     if args.command == "list":
         print(_task_list())
@@ -158,6 +166,20 @@ def main(argv=None) -> int:
         print(f"wrote {info['gif']} and {info['png']} ({info['n_particles']} particles, "
               f"{info['substeps']} substeps, {info['wall_s']:.1f} s)")
     return 0
+
+
+def _bench(argv) -> int:
+    root = Path(__file__).resolve().parent.parent
+    if not (root / "benchmarks" / "suite.py").exists():
+        print("softmac bench: error: the benchmark suite lives in a source checkout's benchmarks/ folder "
+              f"(not found beside {Path(__file__).resolve().parent}); clone the repository and install it "
+              "with pip install -e .", file=sys.stderr)
+        return 2
+    if str(root) not in sys.path:
+        sys.path.insert(0, str(root))
+    from benchmarks import suite
+
+    return suite.main(argv)
 
 
 def _run_or_render(args) -> int:

@@ -1476,6 +1476,14 @@ def make_model(
     msgs = []
     if cfl > cfl_limit:
         msgs.append(f"dt: CFL number c dt / dx = {cfl:.3g} exceeds {cfl_limit} (wave speed c = {c_max:.4g} m/s, dx = {dx:.4g} m); use dt <= {cfl_limit * dx / c_max:.3g} s")
+    if gravity is None:
+        gravity = np.zeros(dim)
+        gravity[1] = -9.8
+    gravity = np.asarray(gravity, float)
+    if gravity.shape != (dim,):
+        raise ValueError(f"gravity: expected shape ({dim},), got {gravity.shape}")
+    if not np.all(np.isfinite(gravity)):
+        raise ValueError(f"gravity: must be finite, got {gravity.tolist()}")
     if particle_v is not None:
         v = np.asarray(particle_v, float)
         if v.shape != x.shape:
@@ -1483,17 +1491,25 @@ def make_model(
         vcfl = float(np.max(np.linalg.norm(v, axis=-1))) * dt / dx
         if vcfl > cfl_limit:
             msgs.append(f"dt: particle CFL |v| dt / dx = {vcfl:.3g} exceeds {cfl_limit}")
+    # Gravity-driven speeds: a particle reaches sqrt(2 |g| h) falling the height h from its start to
+    # the far interior wall along g; the same bound applies to that speed.
+    g_norm = float(np.linalg.norm(gravity))
+    if g_norm > 0:
+        g_hat = gravity / g_norm
+        lo_b = np.asarray(origin) + (bound - 1) * dx
+        hi_b = np.asarray(origin) + (np.asarray(n_grid) - bound) * dx
+        far = np.where(g_hat > 0, hi_b, lo_b)
+        h_fall = max(0.0, float(np.max((far[None, :] - x) @ g_hat)))
+        v_fall = math.sqrt(2.0 * g_norm * h_fall)
+        fcfl = v_fall * dt / dx
+        if fcfl > cfl_limit:
+            msgs.append(f"dt: free-fall CFL sqrt(2 |g| h) dt / dx = {fcfl:.3g} exceeds {cfl_limit} (a particle "
+                        f"falling h = {h_fall:.4g} m to the domain's far wall along gravity reaches "
+                        f"{v_fall:.4g} m/s; dx = {dx:.4g} m); use dt <= {cfl_limit * dx / v_fall:.3g} s")
     for msg in msgs:
         if on_cfl == "error":
             raise ValueError(msg)
         warnings.warn(msg, stacklevel=2)
-
-    if gravity is None:
-        gravity = np.zeros(dim)
-        gravity[1] = -9.8
-    gravity = np.asarray(gravity, float)
-    if gravity.shape != (dim,):
-        raise ValueError(f"gravity: expected shape ({dim},), got {gravity.shape}")
     n = x.shape[0]
     if particle_shards is None:
         particle_shards = default_particle_shards(n)

@@ -60,3 +60,13 @@ def test_suite_json_schema_on_the_stability_part(tmp_path, monkeypatch):
     text, md = suite.table(rec), suite.markdown_table(rec)
     assert "stability" in text and "failed" in text
     assert md.count("\n| ") == 1 + 2 and "min_cfl_limit" in md  # header row + one row per part
+
+
+def test_softmac_bench_command(capsys):
+    from softmac_jax import cli
+
+    assert cli.main(["bench", "--list"]) == 0
+    out = capsys.readouterr().out
+    assert all(name in out for name in suite.PARTS)
+    assert cli.main(["bench", "--only", "nope"]) == 2
+    assert "unknown benchmark part(s) nope" in capsys.readouterr().err

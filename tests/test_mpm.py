@@ -895,6 +895,9 @@ BAD_INPUTS = {
     "on_cfl": (dict(on_cfl="ignore"), "on_cfl"),
     "cfl_wave_speed": (dict(dt=1e-2, materials=_mat(E=1e6)), "dt: CFL"),
     "cfl_particle_speed": (dict(particle_v=np.full((N_OK, 2), 100.0)), "dt: particle CFL"),
+    # at rest and c dt / dx = 0.05, but gravity alone takes a particle ~2 cells per substep
+    "cfl_free_fall": (dict(dt=3e-2, materials=_mat(E=10.0)), "dt: free-fall CFL"),
+    "gravity_nan": (dict(gravity=[0.0, np.nan]), "gravity: must be finite"),
 }
 
 
@@ -910,7 +913,7 @@ def test_ok_kwargs_are_valid():
     assert model.n_particles == N_OK and model.dim == 2
 
 
-@pytest.mark.parametrize("case", ["cfl_wave_speed", "cfl_particle_speed"])
+@pytest.mark.parametrize("case", ["cfl_wave_speed", "cfl_particle_speed", "cfl_free_fall"])
 def test_cfl_warns_with_on_cfl_warn(case):
     over, match = BAD_INPUTS[case]
     with pytest.warns(UserWarning, match=match):
