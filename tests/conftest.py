@@ -23,3 +23,16 @@ jax.config.update("jax_enable_x64", True)
 from softmac_jax.runtime import configure_cpu  # noqa: E402
 
 configure_cpu()
+
+
+#: The slowest files first (measured with --durations at HEAD), so that the two pytest-xdist
+#: workers of ``--dist loadfile`` are not left with one long file at the end. Within a file the
+#: order is unchanged; the sort is deterministic, so every worker collects the same order.
+_SLOW_FIRST = ("test_tasks.py", "test_notebooks.py", "test_tasks_cloth.py", "test_scene.py",
+               "test_scene_cloth.py", "test_cloth_collider.py", "test_contact.py", "test_cli.py",
+               "test_cloth.py", "test_mpm.py", "test_articulated.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(_SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
