@@ -485,7 +485,7 @@ def _mesh_layer(camera, mesh_data, size, basis) -> _Layer:
         view = np.asarray(camera.eye) - pos
     normal *= np.where(np.sum(normal * view, 1) < 0, -1.0, 1.0)[:, None]
     albedo = np.einsum("kc,kcd->kd", bary, alb[tv])
-    line = edge < 0.5 * wire[face]
+    line = (wire[face] > 0) & (edge < 0.5 * wire[face])  # edge < 0 on an edge: no line without wireframe
     albedo[line] *= 0.25
     return _Layer(pix, dep, normal, albedo, np.ones(len(pix), bool))
 
@@ -526,7 +526,7 @@ def _floor_layer(camera, floor: Floor, size, basis) -> _Layer:
         cell = np.floor(pos[:, other] / floor.tile).astype(np.int64).sum(1)
         albedo = np.where((cell % 2 == 0)[:, None], c1, c2)
         # Fade the checker to its mean as a tile shrinks from 6 to 2 px (moire).
-        tile_px = floor.tile * camera.focal(size[0])
+        tile_px = np.full(len(pix), floor.tile * camera.focal(size[0]))
         if not camera.orthographic:
             tile_px = tile_px / np.maximum(t[pix], _EPS)
         keep = np.clip(0.25 * (tile_px - 2.0), 0.0, 1.0)[:, None]

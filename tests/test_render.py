@@ -357,3 +357,125 @@ def test_bad_inputs_raise_clear_errors():
         R.default_camera((0, 0, 0), (1, 1))
     with pytest.raises(ValueError, match="frames"):
         R.write_gif(np.zeros((0, 4, 4, 3), np.uint8), "/tmp/never.gif")
+
+
+# ------------------------------------------------------------ cloths in the run pictures
+#
+# A hand-built task scene (no cloth contact, so no tracing state and no rollout):
+# a 0.6 m square cloth hanging in the plane z = 0.5, one particle in front of it and
+# one behind it, and a static box below it.  An orthographic camera looking along
+# -z at 50 px/m maps world (X, Y) to col 50 X, row 50 (1 - Y).
+
+CLOTH_LO, CLOTH_HI = 0.2, 0.8  # the sheet's x and y extent [m]
+FRONT, BEHIND = (0.35, 0.5, 0.7), (0.65, 0.5, 0.3)  # particle centres [m]
+BOX_CENTRE, BOX_HALF = (0.5, 0.1, 0.5), (0.1, 0.04, 0.04)
+PX_PER_M, SIZE = 50, 50
+
+
+def _px(x, y):
+    """(row, col) of the pixel containing world (x, y) in the front view."""
+    return int(PX_PER_M * (1.0 - y)), int(PX_PER_M * x)
+
+
+def _lambert_u8(rgb, normal):
+    """sRGB uint8 of albedo ``rgb`` lit by the runner's default light (render_frame's)."""
+    light = np.array([0.35, 1.0, 0.55])
+    light /= np.linalg.norm(light)
+    shade = 0.3 + 0.7 * max(float(np.dot(normal, light)), 0.0)
+    return _srgb_u8(R._to_linear(np.asarray(rgb)) * shade)
+
+
+@pytest.fixture(scope="module")
+def cloth_drawing():
+    from softmac_jax import cloth, mesh, mpm, scene, sdf
+    from softmac_jax.tasks import base, runner
+
+    class ClothScene(base.Task):
+        name = "render-cloth-test"
+        configs = {"tiny": base.TaskConfig()}
+
+        def build(self):
+            x = np.array([FRONT, BEHIND])
+            model = mpm.make_model(dim=3, n_grid=(14, 14, 14), dx=0.1, domain_lo=(-0.1, -0.1, -0.1), dt=1e-3,
+                                   materials=[dict(kind="elastic", E=100.0, nu=0.2, rho=1.0)], particle_x=x,
+                                   particle_vol=(0.05 / 0.6) ** 3, gravity=(0.0, 0.0, 0.0), bound=2,
+                                   dtype="float64")
+            sheet = mesh.grid(4, 4, size=(CLOTH_HI - CLOTH_LO,) * 2, plane="xy")
+            sheet = mesh.ClothMesh(sheet.vertices + np.array([CLOTH_LO, CLOTH_LO, 0.5]), sheet.faces)
+            cm = cloth.make_model(sheet, k_stretch=100.0, k_bend=0.01, density=0.1, dt=1e-3, dtype="float64")
+            box = sdf.Collider.create(sdf.box(BOX_HALF), 0.5)
+            return scene.build(model, mpm.init_state(model, x), cloths=[cm], statics=[box],
+                               static_states=[sdf.ColliderState.create(jnp.asarray(BOX_CENTRE))], substeps=1)
+
+    task = ClothScene("tiny", dtype="float64")
+    front = R.Camera(eye=(0.5, 0.5, 3.0), target=(0.5, 0.5, 0.5), orthographic=True,
+                     ortho_height=SIZE / PX_PER_M)
+    drawing = runner.Drawing(task, size=SIZE, camera=front)
+    obs = jax_tree_np(task.render_observe(task.scene, task.state0))
+    return task, drawing, obs
+
+
+def jax_tree_np(tree):
+    import jax
+
+    return jax.tree.map(np.asarray, tree)
+
+
+def test_render_observation_carries_every_cloths_vertices(cloth_drawing):
+    task, _, obs = cloth_drawing
+    rest = np.asarray(task.scene.cloths[0].rest_x)
+    assert len(obs["cloths"]) == 1 and obs["cloths"][0].shape == (16, 3)
+    np.testing.assert_array_equal(obs["cloths"][0], rest)
+    np.testing.assert_allclose(obs["pos"][0], BOX_CENTRE)  # the static box's pose
+    moved = task.state0.replace(cloths=(task.state0.cloths[0].replace(x=task.state0.cloths[0].x + 0.1),))
+    np.testing.assert_allclose(np.asarray(task.render_observe(task.scene, moved)["cloths"][0]), rest + 0.1,
+                               rtol=0, atol=1e-12)  # read from the state, not the rest mesh
+
+
+def test_drawn_cloth_covers_its_pixels_in_the_cloth_colour_and_sorts_with_particles(cloth_drawing):
+    task, drawing, obs = cloth_drawing
+    img = drawing.draw(obs).astype(int)
+    bare = drawing.draw({**obs, "cloths": ()}).astype(int)
+    ii, jj = np.meshgrid(np.arange(SIZE) + 0.5, np.arange(SIZE) + 0.5, indexing="ij")
+    x, y = jj / PX_PER_M, 1.0 - ii / PX_PER_M
+    sheet = (x >= CLOTH_LO) & (x <= CLOTH_HI) & (y >= CLOTH_LO) & (y <= CLOTH_HI)
+    r_px = drawing.radius * PX_PER_M
+    in_front = (jj - PX_PER_M * FRONT[0]) ** 2 + (ii - PX_PER_M * (1 - FRONT[1])) ** 2 <= (r_px + 1) ** 2
+    changed = np.any(img != bare, -1)
+    assert not np.any(changed & ~sheet)  # the cloth changes nothing outside its square
+    cloth_u8 = _lambert_u8(R.MATERIAL_COLORS["cloth"], (0.0, 0.0, 1.0))  # normal towards the eye
+    visible = sheet & ~in_front
+    assert visible.sum() > 0.8 * sheet.sum()
+    np.testing.assert_allclose(img[visible], np.broadcast_to(cloth_u8, img[visible].shape), rtol=0, atol=COLOR_TOL)
+    # The particle in front of the cloth is drawn over it; the one behind is hidden by it.
+    fi, fj = _px(*FRONT[:2])
+    bi, bj = _px(*BEHIND[:2])
+    np.testing.assert_array_equal(img[fi, fj], bare[fi, fj])
+    assert np.abs(img[fi, fj] - cloth_u8).max() > 20
+    np.testing.assert_allclose(img[bi, bj], cloth_u8, rtol=0, atol=COLOR_TOL)
+    assert np.abs(bare[bi, bj] - cloth_u8).max() > 20 and np.any(bare[bi, bj] != bare[0, 0])
+    # The static box is a shaded mesh in its pose (its +z face, flat-shaded, below the sheet).
+    ki, kj = _px(BOX_CENTRE[0], BOX_CENTRE[1])
+    np.testing.assert_allclose(img[ki, kj], _lambert_u8(R.MATERIAL_COLORS["rigid"], (0.0, 0.0, 1.0)),
+                               rtol=0, atol=COLOR_TOL)
+
+
+def test_cloth_is_two_sided_and_the_target_panel_draws_a_target_cloth(cloth_drawing):
+    from softmac_jax.tasks import runner
+
+    task, drawing, obs = cloth_drawing
+    back = R.Camera(eye=(0.5, 0.5, -3.0), target=(0.5, 0.5, 0.5), orthographic=True,
+                    ortho_height=SIZE / PX_PER_M)
+    seen = runner.Drawing(task, size=SIZE, camera=back).draw({**obs, "x": obs["x"] + 10.0})  # particles out of view
+    ci, cj = _px(0.5, 0.5)  # mirrored view: the sheet's centre stays at the image centre
+    np.testing.assert_allclose(seen[ci, cj], _lambert_u8(R.MATERIAL_COLORS["cloth"], (0.0, 0.0, -1.0)),
+                               rtol=0, atol=COLOR_TOL)  # its back face, lit by the ambient term only
+    # A cloth target (the towel's "cloth_x"): the panel draws that cloth and no particles.
+    shift = np.array([0.1, 0.0, 0.0])
+    tgt = drawing.draw_target({"cloth_x": obs["cloths"][0] + shift}).astype(int)
+    alone = drawing._image(None, drawing.cloth_meshes((obs["cloths"][0] + shift,)))
+    np.testing.assert_array_equal(tgt, alone)
+    cloth_u8 = _lambert_u8(R.MATERIAL_COLORS["cloth"], (0.0, 0.0, 1.0))
+    np.testing.assert_allclose(tgt[_px(*FRONT[:2])], cloth_u8, rtol=0, atol=COLOR_TOL)  # no particle drawn
+    np.testing.assert_allclose(tgt[_px(CLOTH_HI + 0.05, 0.5)], cloth_u8, rtol=0, atol=COLOR_TOL)  # moved +x
+    assert task.render_target({"other": np.zeros(3)}) == {} and drawing.draw_target({}) is None

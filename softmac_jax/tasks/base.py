@@ -224,10 +224,20 @@ class Task:
     camera_direction: ClassVar[tuple] = (0.55, 0.6, 1.0)
 
     def render_bounds(self):
-        """(lo (3,), hi (3,)) the pictures never frame beyond [m] (default: the MPM domain)."""
+        """(lo (3,), hi (3,)) the pictures never frame beyond [m].
+
+        Default: the MPM domain, grown to hold every cloth's rest box widened by
+        half its largest side on each side (room for the cloth to move).
+        """
         m = self.scene.mpm
         lo = np.asarray(m.origin, float)
-        return lo, lo + m.dx * (np.asarray(m.n_grid, float) - 1)
+        hi = lo + m.dx * (np.asarray(m.n_grid, float) - 1)
+        for c in self.scene.cloths:
+            x = np.asarray(c.rest_x, float)
+            clo, chi = x.min(0), x.max(0)
+            pad = 0.5 * float(np.max(chi - clo))
+            lo, hi = np.minimum(lo, clo - pad), np.maximum(hi, chi + pad)
+        return lo, hi
 
     def decorations(self) -> list:
         """Extra meshes drawn in pictures only: (vertices, faces, rgb) tuples (default: none)."""
@@ -299,11 +309,34 @@ class Task:
     # -- forward runs ---------------------------------------------------------------
 
     def render_observe(self, sc: scene.Scene, state: scene.SceneState) -> dict:
-        """Particles and every collider's pose (for pictures)."""
+        """What the pictures draw of one state.
+
+        Returns:
+          ``{"x": (n, 3) particle positions [m], "pos": per collider (order of
+          ``scene.colliders``) its (3,) position [m], "quat": per collider its (4,)
+          orientation, "cloths": per cloth of the scene its (n_vertices, 3) vertex
+          positions [m]}``.  Subclasses may add keys (call ``super()``).
+        """
         cst = scene.collider_states(sc, body_links(sc, state))
         return {"x": state.mpm.x,
                 "pos": tuple(c.position for c in cst),
-                "quat": tuple(c.orientation for c in cst)}
+                "quat": tuple(c.orientation for c in cst),
+                "cloths": tuple(c.x for c in state.cloths)}
+
+    def render_target(self, target) -> dict:
+        """What the target panel of the pictures draws (host arrays).
+
+        Returns a dict with, when the target has them, ``"x"``: (n, 3) particle
+        positions [m] (from ``target["x"]``) and ``"cloths"``: per cloth of the
+        scene its (n_vertices, 3) vertex positions [m] or None (from
+        ``target["cloth_x"]``, the first cloth's).  An empty dict: no target panel.
+        """
+        out = {}
+        if "x" in target:
+            out["x"] = np.asarray(target["x"])
+        if "cloth_x" in target and self.scene.cloths:
+            out["cloths"] = (np.asarray(target["cloth_x"]),) + (None,) * (len(self.scene.cloths) - 1)
+        return out
 
     def simulate(self, actions: scene.SceneAction, every: int = 1):
         """Forward run of ``actions``: (final state, render observations at steps 0, every, 2·every, …).

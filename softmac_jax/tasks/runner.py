@@ -24,7 +24,8 @@ that update (the summary's "stopped" message names the iteration), leaving the
 directory resumable at the last finite iterate.
 
 :func:`render` writes ``RUN_DIR/render.gif``: the initial and the optimised
-trajectory side by side (particles and the rigid bodies as shaded meshes).
+trajectory side by side (particles, the rigid bodies and the cloths as shaded
+meshes), drawn by :class:`Drawing`.
 
 Bad arguments raise :class:`RunError` before anything is written.
 """
@@ -349,58 +350,131 @@ def _frame_every(n_steps: int, n_frames: int) -> int:
     return every
 
 
+class Drawing:
+    """How the pictures of a task draw one render observation (host side).
+
+    Args:
+      task: the task (its scene gives the particle materials, the colliders'
+        meshes, the cloths' faces and the floor; its decorations are drawn too).
+      observations: stacked render observations (leading (F,) axes) the camera
+        frames (:meth:`frame_camera`); None: the initial state.
+      size: image height and width [px].
+      camera: a ``render.Camera`` instead of the framing one.
+    """
+
+    def __init__(self, task, observations=None, size: int = 200, camera=None):
+        from softmac_jax import render as rd
+        from softmac_jax import scene as _scene
+        from softmac_jax.tasks import assets
+
+        sc = task.scene
+        self.task, self.size = task, int(size)
+        self.shapes = [assets.shape_mesh(c) for c in _scene.colliders(sc)]
+        self.cloth_faces = [np.asarray(c.faces) for c in sc.cloths]
+        self.deco = [rd.Mesh(v, f, color=c, smooth=False) for v, f, c in task.decorations()]
+        self.palette = rd.material_palette([_material_name(k) for k in sc.mpm.kinds])
+        self.material = np.asarray(sc.mpm.particle_material)
+        self.radius = 0.6 * float(np.mean(np.asarray(sc.mpm.particle_vol))) ** (1 / 3)
+        floor_y = float(sc.mpm.origin[1] + sc.mpm.bound * sc.mpm.dx)
+        if camera is None:
+            if observations is None:
+                observations = [jax.tree.map(lambda a: np.asarray(a)[None], task.render_observe(sc, task.state0))]
+            lo, hi = self.frame_box(observations)
+            camera = rd.default_camera(lo, hi, direction=task.camera_direction, margin=0.02)
+            floor_y = min(floor_y, float(lo[1]))  # a cloth hanging below the MPM domain stays above the floor
+        self.camera = camera
+        self.floor = rd.Floor(height=floor_y, tile=0.1)
+
+    def frame_box(self, observations):
+        """(lo (3,), hi (3,)) [m] the pictures frame for ``observations`` (stacked render observations).
+
+        The box of the particles and the cloths over every frame and the
+        colliders' meshes in their first pose, clipped to ``task.render_bounds()``.
+        """
+        from softmac_jax.tasks import assets
+
+        pts = []
+        for o in observations:
+            pts.append(np.asarray(o["x"]).reshape(-1, 3))
+            pts += [np.asarray(c).reshape(-1, 3) for c in o.get("cloths", ())]
+        o = observations[0]
+        pts += [assets.pose_vertices(v, np.asarray(o["pos"][k])[0], np.asarray(o["quat"][k])[0])
+                for k, (v, _) in enumerate(self.shapes)]
+        allp = np.concatenate([p for p in pts if len(p)])
+        blo, bhi = self.task.render_bounds()
+        return np.maximum(allp.min(0), blo), np.minimum(allp.max(0), bhi)
+
+    def meshes(self, obs) -> list:
+        """The ``render.Mesh`` list of one render observation: colliders (flat), cloths (smooth), decorations."""
+        from softmac_jax import render as rd
+        from softmac_jax.tasks import assets
+
+        rigid = rd.MATERIAL_COLORS["rigid"]
+        out = [rd.Mesh(assets.pose_vertices(v, np.asarray(obs["pos"][k]), np.asarray(obs["quat"][k])), f,
+                       color=rigid, smooth=False) for k, (v, f) in enumerate(self.shapes)]
+        out += self.cloth_meshes(obs.get("cloths", ()))
+        return out + self.deco
+
+    def cloth_meshes(self, cloths) -> list:
+        """Smooth-shaded (two-sided) meshes of per-cloth vertex positions (V, 3) (None: not drawn)."""
+        from softmac_jax import render as rd
+
+        if len(cloths) > len(self.cloth_faces):
+            raise ValueError(f"cloths: {len(cloths)} vertex arrays for a scene of {len(self.cloth_faces)} cloths")
+        rgb = rd.MATERIAL_COLORS["cloth"]
+        return [rd.Mesh(np.asarray(x), f, color=rgb, smooth=True)
+                for x, f in zip(cloths, self.cloth_faces) if x is not None]
+
+    def draw(self, obs) -> np.ndarray:
+        """(size, size, 3) uint8 image of one render observation (``Task.render_observe`` of one state)."""
+        return self._image(obs.get("x"), self.meshes(obs))
+
+    def draw_target(self, target) -> Optional[np.ndarray]:
+        """Image of ``task.render_target(target)`` (particles, cloths, decorations); None when it is empty."""
+        tgt = self.task.render_target(target)
+        if not tgt:
+            return None
+        return self._image(tgt.get("x"), self.cloth_meshes(tgt.get("cloths", ())) + self.deco)
+
+    def _image(self, x, meshes) -> np.ndarray:
+        from softmac_jax import render as rd
+
+        kw = {}
+        if x is not None:
+            kw = dict(material_ids=self.material, palette=self.palette, radius=self.radius)
+            x = np.asarray(x)
+        return rd.render_frame(x, meshes=meshes, camera=self.camera, size=(self.size, self.size),
+                               floor=self.floor, **kw)
+
+
 def render(run_dir, *, n_frames: int = 48, size: int = 200, fps: float = 12.0) -> pathlib.Path:
     """Write ``RUN_DIR/render.gif``: initial | optimised trajectory (| target), side by side.
 
     Particles are drawn with their material colours, every collider (link
-    geoms and static colliders) as a shaded mesh in its pose, plus the task's
-    decorations (e.g. the squeeze palm).  Returns the GIF's path.
+    geoms and static colliders) as a flat-shaded mesh in its pose, every cloth
+    as a smooth-shaded two-sided mesh from its vertex positions, plus the task's
+    decorations (e.g. the squeeze palm); the target panel draws
+    ``task.render_target`` (target particles and/or cloths).  Also writes
+    ``RUN_DIR/render_last.png`` (the last frame).  Returns the GIF's path.
 
     Raises:
       RunError: not a run directory.
     """
     from softmac_jax import render as rd
-    from softmac_jax.tasks import assets
 
     run_dir = pathlib.Path(run_dir)
     task, meta, p0, p1, target = load_run(run_dir)
     every = _frame_every(task.n_steps, n_frames)
     obs = [jax.tree.map(np.asarray, task.simulate(task.actions(task.scene, p), every)[1]) for p in (p0, p1)]
-    sc = task.scene
-    from softmac_jax import scene as _scene
-
-    shapes = [assets.shape_mesh(c) for c in _scene.colliders(sc)]
-    deco = [rd.Mesh(v, f, color=c, smooth=False) for v, f, c in task.decorations()]
-    palette = rd.material_palette([_material_name(k) for k in sc.mpm.kinds])
-    mat = np.asarray(sc.mpm.particle_material)
-    radius = 0.6 * float(np.mean(np.asarray(sc.mpm.particle_vol))) ** (1 / 3)
-    lo = np.min([o["x"].min(axis=(0, 1)) for o in obs], axis=0)
-    hi = np.max([o["x"].max(axis=(0, 1)) for o in obs], axis=0)
-    pts = [assets.pose_vertices(v, obs[0]["pos"][k][0], obs[0]["quat"][k][0]) for k, (v, _) in enumerate(shapes)]
-    if pts:
-        allp = np.concatenate(pts)
-        lo, hi = np.minimum(lo, allp.min(0)), np.maximum(hi, allp.max(0))
-    lo, hi = np.maximum(lo, task.render_bounds()[0]), np.minimum(hi, task.render_bounds()[1])
-    camera = rd.default_camera(lo, hi, direction=task.camera_direction, margin=0.02)
-    floor_y = float(sc.mpm.origin[1] + sc.mpm.bound * sc.mpm.dx)
-    floor = rd.Floor(height=floor_y, tile=0.1)
-
-    def frame(o, i, rgb):
-        meshes = [rd.Mesh(assets.pose_vertices(v, o["pos"][k][i], o["quat"][k][i]), f, color=rgb, smooth=False)
-                  for k, (v, f) in enumerate(shapes)]
-        return rd.render_frame(o["x"][i], material_ids=mat, palette=palette, radius=radius, meshes=meshes + deco,
-                               camera=camera, size=(size, size), floor=floor)
-
-    rigid = rd.MATERIAL_COLORS["rigid"]
-    static_target = None
-    if "x" in target:
-        static_target = _label(rd.render_frame(np.asarray(target["x"]), material_ids=mat, palette=palette,
-                                               radius=radius, meshes=deco, camera=camera, size=(size, size),
-                                               floor=floor), "target")
+    drawing = Drawing(task, obs, size=size)
+    static_target = drawing.draw_target(target)
+    if static_target is not None:
+        static_target = _label(static_target, "target")
     frames = []
     n = obs[0]["x"].shape[0]
     for i in range(n):
-        row = [_label(frame(obs[0], i, rigid), "initial"), _label(frame(obs[1], i, rigid), "optimised")]
+        row = [_label(drawing.draw(jax.tree.map(lambda a: a[i], o)), name)
+               for o, name in zip(obs, ("initial", "optimised"))]
         if static_target is not None:
             row.append(static_target)
         frames.append(np.concatenate(row, axis=1))
@@ -416,5 +490,5 @@ def _material_name(kind) -> str:
             mpm.Material.LIQUID: "liquid", mpm.Material.SAND: "sand"}[mpm.Material(kind)]
 
 
-__all__ = ["RunError", "RUN_FORMAT", "run", "check_arguments", "load_run", "render", "flatten_leaves",
-           "unflatten_leaves"]
+__all__ = ["RunError", "RUN_FORMAT", "Drawing", "run", "check_arguments", "load_run", "render",
+           "flatten_leaves", "unflatten_leaves"]

@@ -248,11 +248,6 @@ class Taco(Task):
         pos[:, :, 1] += FOLD_RISE * frac
         return scene.SceneAction(cloths=(self.cast(pos),))
 
-    def render_observe(self, sc, state):
-        out = super().render_observe(sc, state)
-        out["cloth"] = state.cloths[0].x
-        return out
-
     def render_bounds(self):
         return np.array([0.8, 1.4, 0.8]), np.array([4.2, 3.6, 4.2])
 

@@ -236,10 +236,5 @@ class Towel(Task):
         d = x[-n:].mean(0) - x[:n].mean(0)
         return float(np.degrees(np.arctan2(-d[2], -d[1])))
 
-    def render_observe(self, sc, state):
-        out = super().render_observe(sc, state)
-        out["cloth"] = state.cloths[0].x
-        return out
-
 
 __all__ = ["Towel", "TowelConfig"]
