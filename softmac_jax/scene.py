@@ -15,6 +15,15 @@ One coupled step (SoftMAC eqs. 7–8) of length ``K · mpm.dt``::
    (``articulated.geom_wrenches_to_f_ext``); each cloth one ``cloth.step``, a
    contacting cloth with its averaged vertex reactions as ``f_ext``.
 
+Rigid–rigid contact (``build(..., body_pairs=...)``, ``rigid_contact.BodyPair`` per
+pair): once per coupled step, from the same start-of-step link states as item 1,
+each pair's penalty wrenches (``rigid_contact.pair_wrenches``: a's sampled geoms
+against b's geom SDF, normal penalty, approach damping, regularised Coulomb
+friction; equal and opposite) are added to the two systems' ``f_ext`` of item 3.
+The load is explicit in the articulated step (stability bounds in
+``rigid_contact``).  ``SceneParams.body_pairs`` carries each pair's stiffness,
+damping and friction.
+
 Within the K substeps the manipulators are either held at their start-of-step pose
 (``pose_mode="hold"``, what the SoftMAC reference code does) or advanced
 kinematically from their start-of-step velocities (``pose_mode="advance"``,
@@ -43,7 +52,8 @@ tracing states; ``cloth_collider.crossed`` / ``flags`` read them.
 What a scene does not have is skipped at trace time (Python ``if`` on static
 structure): no articulated geom, no static collider and no contacting cloth means
 no contact pass (plain ``mpm.step`` substeps); no cloth contact means no tracing
-code; no cloth means no cloth code; a single material is ``mpm``'s own business.
+code; no cloth means no cloth code; no body pair means no rigid–rigid contact
+code; a single material is ``mpm``'s own business.
 
 Actions (:class:`SceneAction`, one entry per kind, None: none):
 
@@ -80,7 +90,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from softmac_jax import articulated, cloth, contact, mpm, sdf
+from softmac_jax import articulated, cloth, contact, mpm, rigid_contact, sdf
 from softmac_jax import cloth_collider as cloth_col
 from softmac_jax import mesh as mesh_lib
 from softmac_jax import tracing
@@ -167,6 +177,7 @@ class Scene:
       contact:        contact.ContactConfig of every MPM–collider pair.
       substeps:       static, MPM substeps K per coupled step.
       pose_mode:      static, "hold" or "advance" (see the module docstring).
+      body_pairs:     tuple of ``rigid_contact.PairModel`` (rigid–rigid contact).
     """
 
     mpm: mpm.Model
@@ -179,6 +190,7 @@ class Scene:
     contact: Any = None
     substeps: int = static_field(default=1)
     pose_mode: str = static_field(default=DEFAULT_POSE_MODE)
+    body_pairs: tuple = ()
 
     @property
     def dt(self):
@@ -248,6 +260,8 @@ class SceneParams:
                      static collider) and the config (penalty stiffness, α).
       cloths:        tuple of cloth.ClothParams.
       cloth_contact: tuple of :class:`ClothContactParams`, one per contacting cloth.
+      body_pairs:    tuple of ``rigid_contact.PairParams`` (stiffness, damping,
+                     friction), one per rigid–rigid pair.
     """
 
     mpm: Any
@@ -256,6 +270,7 @@ class SceneParams:
     contact: Any = None
     cloths: tuple = ()
     cloth_contact: tuple = ()
+    body_pairs: tuple = ()
 
 
 # ---------------------------------------------------------------------------
@@ -375,6 +390,7 @@ def step(scene: Scene, state: SceneState, action: Optional[SceneAction] = None, 
     action = SceneAction() if action is None else action
     _check_action(scene, action)
     links = tuple(articulated.link_states(m, s) for m, s in zip(scene.bodies, state.bodies))
+    per_pair = rigid_contact.scene_wrenches(scene.body_pairs, scene.bodies, links) if scene.body_pairs else ()
     ccs = ()
     if scene.has_contact:
         ms, reactions, ccs = _mpm_phase(scene, state, links, action.mpm, remat_substeps)
@@ -386,6 +402,9 @@ def step(scene: Scene, state: SceneState, action: Optional[SceneAction] = None, 
     for i, (model, st) in enumerate(zip(scene.bodies, state.bodies)):
         f_ext = articulated.geom_wrenches_to_f_ext(model, links[i], per_body[i]) if per_body[i] else None
         w = _entry(action.wrench, i)
+        if w is not None:
+            f_ext = w if f_ext is None else f_ext + w
+        w = _entry(per_pair, i)
         if w is not None:
             f_ext = w if f_ext is None else f_ext + w
         bodies.append(articulated.step(model, st, _entry(action.bodies, i), f_ext))
@@ -486,7 +505,8 @@ def get_params(scene: Scene) -> SceneParams:
                        contact=contact.get_params(scene.statics, scene.contact),
                        cloths=tuple(cloth.get_params(c) for c in scene.cloths),
                        cloth_contact=tuple(ClothContactParams(friction=c.friction, d_hat=c.d_hat, softness=c.softness)
-                                           for c in scene.cloth_colliders if c is not None))
+                                           for c in scene.cloth_colliders if c is not None),
+                       body_pairs=tuple(rigid_contact.get_params(p) for p in scene.body_pairs))
 
 
 def apply_params(scene: Scene, params: SceneParams) -> Scene:
@@ -500,7 +520,8 @@ def apply_params(scene: Scene, params: SceneParams) -> Scene:
         raise TypeError(f"params: expected scene.SceneParams (see scene.get_params), got {type(params).__name__}")
     for name, got, want in (("bodies", params.bodies, scene.bodies), ("body_contact", params.body_contact, scene.bodies),
                             ("cloths", params.cloths, scene.cloths),
-                            ("cloth_contact", params.cloth_contact, scene.contacting_cloths)):
+                            ("cloth_contact", params.cloth_contact, scene.contacting_cloths),
+                            ("body_pairs", params.body_pairs, scene.body_pairs)):
         if len(got) != len(want):
             raise ValueError(f"params.{name}: {len(got)} entries for {len(want)} systems")
     contacts = []
@@ -527,7 +548,9 @@ def apply_params(scene: Scene, params: SceneParams) -> Scene:
         bodies=tuple(articulated.apply_params(b, p) for b, p in zip(scene.bodies, params.bodies)),
         body_contact=tuple(contacts), statics=tuple(statics), contact=config,
         cloths=tuple(cloth.apply_params(c, p) for c, p in zip(scene.cloths, params.cloths)),
-        cloth_colliders=tuple(cloth_cols))
+        cloth_colliders=tuple(cloth_cols),
+        body_pairs=tuple(rigid_contact.apply_params(p, q, f"params.body_pairs[{i}]")
+                         for i, (p, q) in enumerate(zip(scene.body_pairs, params.body_pairs))))
 
 
 # ---------------------------------------------------------------------------
@@ -640,7 +663,8 @@ def build(mpm_model: mpm.Model, mpm_state: Optional[mpm.State] = None, *,
           bodies: Sequence = (), body_states: Sequence = (), body_contact: Sequence = (),
           statics: Sequence = (), static_states: Sequence = (),
           cloths: Sequence = (), cloth_states: Sequence = (), cloth_contact=(),
-          contact_model=None, substeps: Optional[int] = None, pose_mode: str = DEFAULT_POSE_MODE):
+          contact_model=None, substeps: Optional[int] = None, pose_mode: str = DEFAULT_POSE_MODE,
+          body_pairs: Sequence = ()):
     """Validate and assemble a coupled scene; returns ``(scene, initial SceneState)``.
 
     Args:
@@ -668,6 +692,8 @@ def build(mpm_model: mpm.Model, mpm_state: Optional[mpm.State] = None, *,
       substeps: MPM substeps K per coupled step (default: the rigid/cloth time
         step over the MPM one; 1 for an MPM-only scene).
       pose_mode: "hold" or "advance" (default :data:`DEFAULT_POSE_MODE`).
+      body_pairs: ``rigid_contact.BodyPair`` specs of rigid–rigid contact between
+        the articulated systems (3D scenes; indices into ``bodies``).
     Raises:
       ValueError naming the offending argument: unknown contact model or pose
       mode; a body or cloth time step that is not ``substeps`` MPM substeps; a
@@ -675,7 +701,10 @@ def build(mpm_model: mpm.Model, mpm_state: Optional[mpm.State] = None, *,
       above d̂, a sharded MPM model); a
       geom or static collider that comes nowhere near the MPM domain; a cloth
       with no faces; dtypes that differ from the MPM model's; mismatched counts
-      or shapes.  TypeError for a static collider contact cannot use.
+      or shapes; a bad ``body_pairs`` entry (``body_pairs[i].<field>``: a == b,
+      an index out of range, a geom that cannot be sampled, a negative
+      stiffness, damping or friction, slip_velocity <= 0, points_per_geom < 1, a
+      2D scene).  TypeError for a static collider contact cannot use.
     """
     if mpm_state is None:
         raise ValueError("mpm_state: give the initial MPM state (mpm.init_state)")
@@ -686,6 +715,9 @@ def build(mpm_model: mpm.Model, mpm_state: Optional[mpm.State] = None, *,
         raise ValueError(f"pose_mode: expected one of {POSE_MODES}, got {pose_mode!r}")
     config = _contact_config(contact_model)
     bodies, cloths, statics = tuple(bodies), tuple(cloths), tuple(statics)
+    body_pairs = tuple(body_pairs)
+    if body_pairs and mpm_model.dim != 3:
+        raise ValueError(f"body_pairs: rigid-rigid contact needs a 3D scene, got a {mpm_model.dim}D MPM model")
     if (bodies or cloths) and mpm_model.dim != 3:
         raise ValueError(f"mpm_model.dim: articulated bodies and cloths need a 3D MPM model, got {mpm_model.dim}D")
     dtype = mpm_model.dt.dtype
@@ -742,9 +774,10 @@ def build(mpm_model: mpm.Model, mpm_state: Optional[mpm.State] = None, *,
     # one compiled program per cloth instead of hundreds of eager dispatches (the tracing's grid build)
     ccs = tuple(jax.jit(cloth_col.init_state)(cloth_cols[j], cloth_states[j].x, cloth_states[j].v, mpm_state.x, mpm_state.v)
                 for j in range(len(cloths)) if cloth_cols[j] is not None)
+    rigid_pairs = tuple(rigid_contact.build_pair(p, bodies, f"body_pairs[{i}]") for i, p in enumerate(body_pairs))
     scene = Scene(mpm=mpm_model, bodies=bodies, body_contact=pairs, statics=statics,
                   static_states=tuple(static_states), cloths=cloths, cloth_colliders=cloth_cols, contact=config,
-                  substeps=substeps, pose_mode=pose_mode)
+                  substeps=substeps, pose_mode=pose_mode, body_pairs=rigid_pairs)
     return scene, SceneState(mpm=mpm_state, bodies=body_states, cloths=cloth_states, cloth_contact=ccs)
 
 
