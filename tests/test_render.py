@@ -430,6 +430,11 @@ def test_render_observation_carries_every_cloths_vertices(cloth_drawing):
     moved = task.state0.replace(cloths=(task.state0.cloths[0].replace(x=task.state0.cloths[0].x + 0.1),))
     np.testing.assert_allclose(np.asarray(task.render_observe(task.scene, moved)["cloths"][0]), rest + 0.1,
                                rtol=0, atol=1e-12)  # read from the state, not the rest mesh
+    from softmac_jax.tasks import runner
+
+    framed = runner.Drawing(task, size=SIZE)  # its camera frames the initial state
+    cols, rows, depth = R.project_points(framed.camera, np.concatenate([obs["cloths"][0], obs["x"]]), (SIZE, SIZE))
+    assert np.all(depth > 0) and np.all((cols > 0) & (cols < SIZE) & (rows > 0) & (rows < SIZE))
 
 
 def test_drawn_cloth_covers_its_pixels_in_the_cloth_colour_and_sorts_with_particles(cloth_drawing):

@@ -378,7 +378,8 @@ class Drawing:
         floor_y = float(sc.mpm.origin[1] + sc.mpm.bound * sc.mpm.dx)
         if camera is None:
             if observations is None:
-                observations = [jax.tree.map(lambda a: np.asarray(a)[None], task.render_observe(sc, task.state0))]
+                first = jax.jit(task.render_observe)(sc, task.state0)  # one program, not op by op
+                observations = [jax.tree.map(lambda a: np.asarray(a)[None], first)]
             lo, hi = self.frame_box(observations)
             camera = rd.default_camera(lo, hi, direction=task.camera_direction, margin=0.02)
             floor_y = min(floor_y, float(lo[1]))  # a cloth hanging below the MPM domain stays above the floor
