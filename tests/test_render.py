@@ -484,3 +484,26 @@ def test_cloth_is_two_sided_and_the_target_panel_draws_a_target_cloth(cloth_draw
     np.testing.assert_allclose(tgt[_px(*FRONT[:2])], cloth_u8, rtol=0, atol=COLOR_TOL)  # no particle drawn
     np.testing.assert_allclose(tgt[_px(CLOTH_HI + 0.05, 0.5)], cloth_u8, rtol=0, atol=COLOR_TOL)  # moved +x
     assert task.render_target({"other": np.zeros(3)}) == {} and drawing.draw_target({}) is None
+
+
+def test_cutaway_shows_the_particles_inside_a_cup():
+    from softmac_jax import sdf
+    from softmac_jax.tasks import assets, runner
+
+    v, f = assets.shape_mesh(sdf.open_cup(0.3, 0.5, 0.05))  # axis +y through the origin, bottom at y = 0
+    v = v + np.array([0.0, -0.25, 0.0])
+    cam = _front_camera(orthographic=True, ortho_height=1.0)  # 40 px/m at 40 px; looks along -z
+    cut = runner.cutaway_faces(v, f, (0.0, -0.25, 0.0), (0.0, 1.0, 0.0), cam)
+    centroid_z = v[cut].mean(1)[:, 2]
+    assert np.all(centroid_z <= 1e-12)  # only the half behind the axis plane facing the camera
+    assert 0.4 * len(f) < len(cut) < 0.6 * len(f)
+    kw = dict(particle_colors=RED, radius=0.1, camera=cam, size=(40, 40), background=BLACK, light_dir=(0, 0, 1),
+              ambient=1.0)
+    inside = np.array([[0.0, 0.0, 0.0]])
+    closed = R.render_frame(inside, meshes=[(v, f, BLUE)], **kw)
+    opened = R.render_frame(inside, meshes=[(v, cut, BLUE)], **kw)
+    np.testing.assert_array_equal(closed[20, 20], [0, 0, 255])  # hidden by the cup's front wall
+    np.testing.assert_array_equal(opened[20, 20], [255, 0, 0])  # seen through the cut
+    np.testing.assert_array_equal(opened[20, 28], [0, 0, 255])  # beside it (x = 0.21 m): the back inner wall
+    along = runner.cutaway_faces(v, f, (0.0, -0.25, 0.0), (0.0, 0.0, 1.0), cam)  # looking along the axis
+    assert len(along) == len(f)

@@ -365,11 +365,16 @@ class Drawing:
     def __init__(self, task, observations=None, size: int = 200, camera=None):
         from softmac_jax import render as rd
         from softmac_jax import scene as _scene
+        from softmac_jax import sdf
         from softmac_jax.tasks import assets
 
         sc = task.scene
         self.task, self.size = task, int(size)
-        self.shapes = [assets.shape_mesh(c) for c in _scene.colliders(sc)]
+        cols = _scene.colliders(sc)
+        self.shapes = [assets.shape_mesh(c) for c in cols]
+        #: per collider: drawn cut away (the near half of a solid of revolution removed, so that the particles
+        #: inside a bottle or a cup show)
+        self.cut = [isinstance(c.shape, (sdf.Lathe, sdf.OpenCup)) for c in cols]
         self.cloth_faces = [np.asarray(c.faces) for c in sc.cloths]
         self.deco = [rd.Mesh(v, f, color=c, smooth=False) for v, f, c in task.decorations()]
         self.palette = rd.material_palette([_material_name(k) for k in sc.mpm.kinds])
@@ -411,8 +416,13 @@ class Drawing:
         from softmac_jax.tasks import assets
 
         rigid = rd.MATERIAL_COLORS["rigid"]
-        out = [rd.Mesh(assets.pose_vertices(v, np.asarray(obs["pos"][k]), np.asarray(obs["quat"][k])), f,
-                       color=rigid, smooth=False) for k, (v, f) in enumerate(self.shapes)]
+        out = []
+        for k, (v, f) in enumerate(self.shapes):
+            pos, quat = np.asarray(obs["pos"][k]), np.asarray(obs["quat"][k])
+            v = assets.pose_vertices(v, pos, quat)
+            if self.cut[k]:
+                f = cutaway_faces(v, f, pos, assets.quat_to_matrix_np(quat)[:, 1], self.camera)
+            out.append(rd.Mesh(v, f, color=rigid, smooth=False))
         out += self.cloth_meshes(obs.get("cloths", ()))
         return out + self.deco
 
@@ -448,11 +458,33 @@ class Drawing:
                                floor=self.floor, **kw)
 
 
+def cutaway_faces(vertices, faces, origin, axis, camera) -> np.ndarray:
+    """The faces of a posed solid of revolution behind the plane through its axis that faces the camera.
+
+    Args:
+      vertices: (v, 3) posed vertices [m]; faces: (f, 3) vertex indices.
+      origin: (3,) a point of the axis [m]; axis: (3,) its direction.
+      camera: the ``render.Camera``.
+    Returns:
+      (k, 3) the faces whose centroid lies at or beyond that plane along the
+      view direction (all faces when the camera looks along the axis).
+    """
+    v, f = np.asarray(vertices, float), np.asarray(faces)
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    fwd = camera.basis()[2]
+    n = fwd - np.dot(fwd, a) * a
+    if np.linalg.norm(n) < 1e-6:
+        return f
+    keep = (v[f].mean(1) - np.asarray(origin, float)) @ n >= 0.0
+    return f[keep]
+
+
 def render(run_dir, *, n_frames: int = 48, size: int = 200, fps: float = 12.0) -> pathlib.Path:
     """Write ``RUN_DIR/render.gif``: initial | optimised trajectory (| target), side by side.
 
     Particles are drawn with their material colours, every collider (link
-    geoms and static colliders) as a flat-shaded mesh in its pose, every cloth
+    geoms and static colliders) as a flat-shaded mesh in its pose (bottles and
+    cups, solids of revolution, cut away along their axis: :func:`cutaway_faces`), every cloth
     as a smooth-shaded two-sided mesh from its vertex positions, plus the task's
     decorations (e.g. the squeeze palm); the target panel draws
     ``task.render_target`` (target particles and/or cloths).  Also writes
@@ -491,5 +523,5 @@ def _material_name(kind) -> str:
             mpm.Material.LIQUID: "liquid", mpm.Material.SAND: "sand"}[mpm.Material(kind)]
 
 
-__all__ = ["RunError", "RUN_FORMAT", "Drawing", "run", "check_arguments", "load_run", "render",
+__all__ = ["RunError", "RUN_FORMAT", "Drawing", "cutaway_faces", "run", "check_arguments", "load_run", "render",
            "flatten_leaves", "unflatten_leaves"]
