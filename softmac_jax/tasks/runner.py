@@ -356,8 +356,8 @@ class Drawing:
     Args:
       task: the task (its scene gives the particle materials, the colliders'
         meshes, the cloths' faces and the floor; its decorations are drawn too).
-      observations: stacked render observations (leading (F,) axes) the camera
-        frames (:meth:`frame_camera`); None: the initial state.
+      observations: a list of stacked render observations (each with leading
+        (F,) axes) the camera frames (:meth:`frame_box`); None: the initial state.
       size: image height and width [px].
       camera: a ``render.Camera`` instead of the framing one.
     """
@@ -392,7 +392,7 @@ class Drawing:
         self.floor = rd.Floor(height=floor_y, tile=0.1)
 
     def frame_box(self, observations):
-        """(lo (3,), hi (3,)) [m] the pictures frame for ``observations`` (stacked render observations).
+        """(lo (3,), hi (3,)) [m] the pictures frame for ``observations`` (a list of stacked render observations).
 
         The box of the particles and the cloths over every frame and the
         colliders' meshes in their first pose, clipped to ``task.render_bounds()``.
