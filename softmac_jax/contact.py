@@ -180,10 +180,10 @@ class ContactConfig:
             raise ValueError(f"iterations: must be >= 1, got {iterations}")
         if alpha is None:
             alpha = DEFAULT_ALPHA if normalize else DEFAULT_ALPHA_PLAIN
-        if alpha <= 0:
-            raise ValueError(f"alpha: must be > 0, got {alpha}")
-        if stiffness < 0:
-            raise ValueError(f"stiffness: must be >= 0, got {stiffness}")
+        if not (np.isfinite(alpha) and alpha > 0):
+            raise ValueError(f"alpha: must be finite and > 0, got {alpha}")
+        if not (np.isfinite(stiffness) and stiffness >= 0):
+            raise ValueError(f"stiffness: must be finite and >= 0, got {stiffness}")
         if not 0.0 <= band_capacity <= 1.0:
             raise ValueError(f"band_capacity: must be in [0, 1], got {band_capacity}")
         return ContactConfig(kind=int(ContactModel(kind)), iterations=int(iterations), solver=solver,
@@ -837,6 +837,7 @@ def step_with_info(
     colliders, cstates = tuple(colliders), tuple(cstates)
     if len(colliders) != len(cstates):
         raise ValueError(f"cstates: {len(cstates)} states for {len(colliders)} colliders")
+    mpm.check_state_shapes(model, state)
     mpm.check_controls(model, action, f_ext)
     if not colliders:
         return mpm.step(model, state, action, f_ext), (), {}

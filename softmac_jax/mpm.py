@@ -1019,11 +1019,28 @@ def external_impulse(model: Model, state: State, action: Optional[jax.Array] = N
 
 def check_controls(model: Model, action: Optional[jax.Array] = None, f_ext: Optional[jax.Array] = None) -> None:
     """Raise ValueError if ``action`` is not (n_groups, d) or ``f_ext`` not (n_particles, d)."""
-    if action is not None and model.n_groups > 0 and jnp.shape(action) != (model.n_groups, model.dim):
+    if action is not None and model.n_groups == 0:
+        raise ValueError(f"action: the model has no control groups (n_groups=0), so an action of shape "
+                         f"{jnp.shape(action)} would be ignored; give particle_group/n_groups to make_model, "
+                         f"or pass action=None")
+    if action is not None and jnp.shape(action) != (model.n_groups, model.dim):
         raise ValueError(f"action: expected shape {(model.n_groups, model.dim)}, got {jnp.shape(action)}")
     if f_ext is not None and jnp.shape(f_ext) != (model.n_particles, model.dim):
         raise ValueError(f"f_ext: expected shape {(model.n_particles, model.dim)} (n_particles, dim), "
                          f"got {jnp.shape(f_ext)}")
+
+
+def check_state_shapes(model: Model, state: State) -> None:
+    """Raise ValueError if ``state``'s arrays do not match ``model`` (checked at trace time, free).
+
+    x, v: (n_particles, d); F, C: (n_particles, d, d).
+    """
+    n, d = model.n_particles, model.dim
+    for name, shape in (("x", (n, d)), ("v", (n, d)), ("F", (n, d, d)), ("C", (n, d, d))):
+        got = jnp.shape(getattr(state, name))
+        if got != shape:
+            raise ValueError(f"state.{name}: expected shape {shape} for this model ({n} particles, {d}D), "
+                             f"got {got} (a state built for another model?)")
 
 
 def step(model: Model, state: State, action: Optional[jax.Array] = None,
@@ -1044,6 +1061,7 @@ def step(model: Model, state: State, action: Optional[jax.Array] = None,
     particles per local device (:func:`map_particle_shards`) and the k grids
     are summed; the result equals k = 1 up to the order of that sum.
     """
+    check_state_shapes(model, state)
     check_controls(model, action, f_ext)
     out, _ = map_particle_shards(model, _step_local, state, action, f_ext, particle_args=(1,))
     return out
@@ -1421,8 +1439,14 @@ def make_model(
     grp = np.full(n, -1, np.int32) if particle_group is None else np.asarray(particle_group, np.int32)
     if grp.shape != (n,):
         raise ValueError(f"particle_group: expected shape ({n},), got {grp.shape}")
+    if isinstance(n_groups, bool) or not isinstance(n_groups, (int, np.integer)) or n_groups < 0:
+        raise ValueError(f"n_groups: must be an int >= 0, got {n_groups!r}")
     if grp.max() >= n_groups:
         raise ValueError(f"particle_group: group {grp.max()} >= n_groups={n_groups}")
+    if grp.min() < -1:
+        raise ValueError(f"particle_group: groups are -1 (none) or in [0, n_groups), got {grp.min()}")
+    if not (math.isfinite(float(wall_friction)) and float(wall_friction) >= 0):
+        raise ValueError(f"wall_friction: must be finite and >= 0, got {wall_friction}")
 
     lo_ok, hi_ok = interior_bounds(origin, n_grid, dx, bound)
     outside = np.any((x < lo_ok) | (x > hi_ok), axis=-1)
@@ -1449,6 +1473,9 @@ def make_model(
         if unknown:
             raise ValueError(f"materials[{i}]: unknown fields {sorted(unknown)}")
         vals = {**defaults, **spec}
+        for k, val in spec.items():
+            if not np.all(np.isfinite(np.asarray(val, float))):
+                raise ValueError(f"materials[{i}].{k}: must be finite, got {val}")
         if not vals["E"] > 0:
             raise ValueError(f"materials[{i}].E: Young's modulus must be > 0, got {vals['E']}")
         if not -1.0 < vals["nu"] < 0.5:

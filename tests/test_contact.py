@@ -734,3 +734,15 @@ def test_reduced_incline_follows_coulomb():
     a = np.polyfit(t[sel], np.asarray(v)[sel], 1)[0]
     a_ref = 9.8 * (math.sin(theta) - mu * math.cos(theta))
     assert abs(a / a_ref - 1.0) <= INCLINE_RTOL, (a, a_ref)
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(alpha=float("nan")), "alpha: must be finite"),
+    (dict(alpha=-1.0), "alpha"),
+    (dict(stiffness=float("nan")), "stiffness: must be finite"),
+    (dict(stiffness=float("inf")), "stiffness: must be finite"),
+    (dict(stiffness=-1.0), "stiffness"),
+])
+def test_contact_config_rejects_non_finite_and_negative(kw, match):
+    with pytest.raises(ValueError, match=match):
+        contact.ContactConfig.create("forecast", **kw)

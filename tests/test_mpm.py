@@ -20,6 +20,7 @@ velocities, dt or gravity never recompile.
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import chex
@@ -898,6 +899,13 @@ BAD_INPUTS = {
     # at rest and c dt / dx = 0.05, but gravity alone takes a particle ~2 cells per substep
     "cfl_free_fall": (dict(dt=3e-2, materials=_mat(E=10.0)), "dt: free-fall CFL"),
     "gravity_nan": (dict(gravity=[0.0, np.nan]), "gravity: must be finite"),
+    "viscosity_nan": (dict(materials=_mat(kind="liquid", viscosity=np.nan)), r"materials\[0\]\.viscosity: must be finite"),
+    "E_inf": (dict(materials=_mat(E=np.inf)), r"materials\[0\]\.E: must be finite"),
+    "yield_nan": (dict(materials=_mat(kind="plastic", yield_stress=np.nan)), r"materials\[0\]\.yield_stress"),
+    "wall_friction_negative": (dict(walls="friction", wall_friction=-0.1), "wall_friction"),
+    "wall_friction_nan": (dict(walls="friction", wall_friction=np.nan), "wall_friction"),
+    "group_below_minus_one": (dict(particle_group=np.full(N_OK, -2, np.int32), n_groups=1), "particle_group"),
+    "n_groups_negative": (dict(n_groups=-1), "n_groups"),
 }
 
 
@@ -943,6 +951,15 @@ def test_bad_state_and_action_shapes():
             jax.eval_shape(mpm.step, model, state, bad)
     out = jax.eval_shape(mpm.step, model, state, jnp.zeros((2, 2)))
     assert out.x.shape == (N_OK, 2)
+    # an action given to a model without control groups is an error, not silently ignored
+    plain = mpm.make_model(**kw)
+    with pytest.raises(ValueError, match="action: the model has no control groups"):
+        jax.eval_shape(mpm.step, plain, mpm.init_state(plain, x), jnp.zeros((1, 2)))
+    # a state of another model: a ValueError naming the field, not a broadcasting error deep inside
+    other = mpm.init_state(plain, x)
+    for name, bad in (("x", other.x[:-1]), ("v", other.v[:, :1]), ("F", other.F[:, :1]), ("C", other.C[:-1])):
+        with pytest.raises(ValueError, match=f"state.{name}: expected shape"):
+            jax.eval_shape(mpm.step, plain, dataclasses.replace(other, **{name: bad}))
     with pytest.raises(ValueError, match="n_steps"):
         mpm.rollout(model, state)
     with pytest.raises(ValueError, match="checkpoint policy"):
