@@ -4,10 +4,11 @@ Sections (each a block of the JSON and a printed table):
 
 * ``mpm_only``: an MPM-only scene through ``scene.rollout`` vs ``mpm.rollout`` of
   the same substeps (forward, jitted, best of N): target ≤ 1.02×.
-* ``stages``: one coupled step of the pour scene split by stage: MPM substeps
-  alone, the contact pass (contact substeps minus plain substeps), the rigid
-  step (link kinematics, geom states, wrench conversion, articulated step);
-  tracing and cloth: no cloth coupling yet.
+* ``stages``: one coupled step split by stage, for the pour scene (MPM substeps
+  alone, the contact pass = contact substeps minus plain substeps, the rigid
+  step: link kinematics, geom states, wrench conversion, articulated step) and
+  the taco scene (MPM, cloth contact, tracing: the per-substep z updates and the
+  after-cloth-step rebuild, the cloth step).
 * ``grad_error``: directional derivatives of a loss vs central finite
   differences of our F, float64, on the door (door-angle loss w.r.t. the soft
   gripper's group forces, MPM → rigid) and the pour (glass height and tilt plus
@@ -233,8 +234,58 @@ def bench_stages(quick: bool):
     t = {k: timeit(lambda f=f, a=a: _block(f(*a)), repeat=repeat) for k, (f, a) in fs.items()}
     row = dict(scene="pour", n_particles=sc.mpm.n_particles, n_grid=n_grid, K=K,
                mpm_ms=1e3 * t["mpm"], contact_ms=1e3 * (t["contact_substeps"] - t["mpm"]), rigid_ms=1e3 * t["rigid"],
-               tracing_ms="n/a", cloth_ms="n/a", coupled_step_ms=1e3 * t["coupled_step"])
-    return [row]
+               tracing_ms=0.0, cloth_ms=0.0, coupled_step_ms=1e3 * t["coupled_step"])
+    return [row, _taco_stages(quick, repeat)]
+
+
+def _taco_stages(quick: bool, repeat: int) -> dict:
+    """One coupled step of the taco scene (cloth -> MPM, traced cloth contact) split by stage.
+
+    mpm: K plain MPM substeps; contact: K contact substeps against the held cloth
+    collider minus the plain ones; tracing: K ``cloth_collider.substep_update``
+    calls plus one ``after_cloth_step`` (the grid rebuild and the z update after
+    the cloth moved); cloth: one ``cloth.step`` with the attachment targets and a
+    vertex load.  float32, the task's small scale (tiny with --quick).
+    """
+    from softmac_jax import cloth
+    from softmac_jax import cloth_collider as ccol
+    from softmac_jax import tasks
+
+    task = tasks.make("taco", "tiny" if quick else "small", dtype=jnp.float32)
+    sc, st = task.scene, task.state0
+    K = sc.substeps
+    j = sc.contacting_cloths[0]
+    col, cs0 = sc.cloth_colliders[j], st.cloth_contact[0]
+    cm, cst = sc.cloths[j], st.cloths[j]
+    act = task.actions(sc, task.init_params())
+    a0 = jax.tree.map(lambda x: x[0], act)
+    cloth_act = a0.cloths[j] if a0.cloths else None
+    held = cs0.replace(x=cst.x, v=cst.v)
+
+    def mpm_k(ms):
+        return jax.lax.fori_loop(0, K, lambda _, s: mpm.step(sc.mpm, s), ms)
+
+    def contact_k(ms):
+        return jax.lax.fori_loop(0, K, lambda _, s: contact.step(sc.mpm, s, (col,), (held,), sc.contact)[0], ms)
+
+    def tracing_k(ms):
+        def body(_, c):
+            return ccol.substep_update(col, c, ms.x, ms.x + 1e-4, ms.v)
+        c = jax.lax.fori_loop(0, K, body, held)
+        return ccol.after_cloth_step(col, c, cst.x + 1e-4, cst.v, ms.x)
+
+    f_load = jnp.zeros_like(cst.x)
+
+    def cloth_1(c):
+        return cloth.step(cm, c, cloth_act, f_load)
+
+    fs = dict(mpm=(jax.jit(mpm_k), (st.mpm,)), contact_substeps=(jax.jit(contact_k), (st.mpm,)),
+              tracing=(jax.jit(tracing_k), (st.mpm,)), cloth=(jax.jit(cloth_1), (cst,)),
+              coupled_step=(jax.jit(lambda s: scene.step(sc, s, a0)), (st,)))
+    t = {k: timeit(lambda f=f, a=a: _block(f(*a)), repeat=repeat) for k, (f, a) in fs.items()}
+    return dict(scene="taco", n_particles=sc.mpm.n_particles, n_grid=max(sc.mpm.n_grid), K=K,
+                mpm_ms=1e3 * t["mpm"], contact_ms=1e3 * (t["contact_substeps"] - t["mpm"]), rigid_ms=0.0,
+                tracing_ms=1e3 * t["tracing"], cloth_ms=1e3 * t["cloth"], coupled_step_ms=1e3 * t["coupled_step"])
 
 
 def _fd_check(vg, x0, dirs, h, dx):
