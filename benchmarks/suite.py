@@ -165,6 +165,8 @@ PARTS = {
                           figures=_fig_rows_finite, in_quick=False),
     "render_speed": Part("render_speed.py", "headless renderer frames per second", figures=_fig_rows_finite,
                          in_quick=False),
+    "rigid_contact": Part("rigid_contact.py", "rigid-rigid contact: rest, pinch hold/slip, Panda hold vs analytic, "
+                          "cost", quick=("--quick", "--only", "rest", "pinch"), figures=_fig_summary),
 }
 
 

@@ -43,13 +43,16 @@ from the two systems' start-of-step :class:`~softmac_jax.articulated.LinkStates`
    articulated ``f_ext`` convention, (n_body, 6) world frame ``[force N, torque N·m
    about each link's COM]``; forces on geoms fixed in the world are dropped.
 
-Stability.  The load is explicit in the articulated step (semi-implicit Euler):
-the sum of the in-contact sample stiffnesses acting on a body of (effective) mass
-``m`` must stay below ``m (2/dt)²``, and the friction's viscous coefficient
-``μ N / v_s`` (N the total normal force on it) below ``2 m / dt``; past either
-the contact oscillates with growing amplitude.  With the second bound the
-creep speed of a friction hold cannot go below about ``g dt / 2``.  Measured
-figures are in docs/rigid_contact.md.
+Stability.  The load is explicit in the articulated step (semi-implicit Euler).
+With ``m`` the effective mass at the contact, ``1 / (1/m_body + |r × t|² / I)``
+(r the lever from the body's COM, t the force direction; rotation makes it
+smaller than the body's mass), the sum of the in-contact sample stiffnesses on
+it must stay below ``m (2/dt)²`` and the friction's viscous slope
+``μ N / v_s`` (N the total normal force) below ``2 m / dt``; past either the
+contact oscillates with growing amplitude (bounded by the ramp and the friction
+saturation, but not physical).  With the second bound the creep speed of a
+friction hold cannot go below about ``g dt / 2``.  Measured figures are in
+docs/rigid_contact.md.
 
 The contact is one-sided: only a's samples are tested against b's surface (an
 edge of b pressing into the middle of a's face between samples is not seen), and a

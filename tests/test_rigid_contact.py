@@ -227,13 +227,12 @@ def test_rollout_gradient_matches_finite_differences():
         return s.q[0] + 3.0 * s.q[1] + 0.1 * s.qd[0]
 
     theta = jnp.asarray([5e4, 0.4, 0.3])
-    val_grad = jax.jit(jax.value_and_grad(loss))
-    f = jax.jit(loss)
+    val_grad = jax.jit(jax.value_and_grad(loss))  # one compilation serves the FD evaluations too
     _, g = val_grad(theta)
     for i in range(3):
         h = FD_STEP * float(abs(theta[i]))
         e = jnp.zeros(3).at[i].set(h)
-        fd = (float(f(theta + e)) - float(f(theta - e))) / (2 * h)
+        fd = (float(val_grad(theta + e)[0]) - float(val_grad(theta - e)[0])) / (2 * h)
         assert abs(float(g[i]) - fd) <= FD_TOL * abs(fd), (i, float(g[i]), fd)
 
 
@@ -290,7 +289,7 @@ def test_scene_step_adds_pair_wrenches(scene_parts):
     m, ms, box, table = scene_parts
     spec = rc.BodyPair(a=0, a_geoms=(0,), b=1, b_geom=0, stiffness=5e4, damping=50.0, friction=0.5,
                        slip_velocity=0.05, points_per_geom=24)
-    cfg = contact.ContactConfig.create("forecast", band_capacity=0.0)
+    cfg = contact.ContactConfig.create("particle")  # the cheapest to compile; the particles are far away
     s0_box = art.init_state(box, qd=[0.2, -0.05, 0, 0, 0, 0.5])
     sc, st = scene.build(m, ms, bodies=[box, table], body_states=[s0_box, art.init_state(table)],
                          contact_model=cfg, body_pairs=[spec])
