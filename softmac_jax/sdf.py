@@ -102,7 +102,7 @@ DEFAULT_D_HAT = 5e-3
 #: Default softness β [1/m] of the blend s = min(exp(−β d), 1) (SoftMAC's value).
 DEFAULT_SOFTNESS = 666.0
 #: Version tag hashed into mesh-SDF cache keys; bump when the grid algorithm changes.
-_CACHE_VERSION = "softmac_jax.sdf.v1"
+_CACHE_VERSION = "softmac_jax.sdf.v2"
 
 # -----------------------------------------------------------------------------------
 # Collider state and rigid-body kinematics
@@ -934,11 +934,31 @@ def _outside_by_pseudo_normal(mesh, pts, closest, tri) -> np.ndarray:
 
 
 def _closest_points_trimesh(mesh, pts: np.ndarray, chunk: int = 16384):
-    """trimesh.proximity.closest_point in chunks (it refuses very large queries)."""
+    """Exact closest points among trimesh's candidate triangles (rtree culling), in chunks.
+
+    ``trimesh.proximity.closest_point`` itself treats two candidates whose squared
+    distances differ by less than ``tol.merge`` (1e-8 m²) as tied and may return the
+    farther one, off by up to 1e-8 m² / d (1e-4 m on the surface); here the nearest
+    candidate is taken exactly (``_closest_on_triangles``, float64).  The candidates
+    (``trimesh.proximity.nearby_faces``) hold every triangle within the nearest vertex's
+    distance, so they contain the closest one.
+    """
     import trimesh
 
-    out = [trimesh.proximity.closest_point(mesh, pts[s : s + chunk])
-           for s in range(0, len(pts), chunk)]
+    tris = np.asarray(mesh.triangles, dtype=np.float64)
+    out = []
+    for s in range(0, len(pts), chunk):
+        p = pts[s : s + chunk]
+        cand = trimesh.proximity.nearby_faces(mesh, p)
+        counts = np.asarray([len(c) for c in cand])
+        flat = np.concatenate(cand).astype(np.int64)
+        rows = np.repeat(np.arange(len(p)), counts)
+        t = tris[flat]
+        cp = _closest_on_triangles(p[rows], t[:, 0], t[:, 1], t[:, 2])
+        d2 = np.sum((cp - p[rows]) ** 2, axis=-1)
+        order = np.lexsort((d2, rows))  # by point, nearest candidate first
+        first = order[np.concatenate([[0], np.cumsum(counts)[:-1]])]
+        out.append((cp[first], np.sqrt(d2[first]), flat[first]))
     return tuple(np.concatenate([o[i] for o in out]) for i in range(3))
 
 
