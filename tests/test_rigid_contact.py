@@ -310,13 +310,16 @@ def test_scene_step_adds_pair_wrenches(scene_parts):
     # no pairs == pairs with zero parameters, bit for bit; params round trip
     p = scene.get_params(sc)
     assert len(p.body_pairs) == 1 and float(p.body_pairs[0].stiffness) == 5e4
-    zero = p.replace(body_pairs=(rc.PairParams(stiffness=jnp.asarray(0.0), damping=jnp.asarray(0.0),
-                                               friction=jnp.asarray(0.0)),))
-    qz = np.asarray(roll(scene.apply_params(sc, zero), st))
+    zeros = rc.PairParams(stiffness=jnp.asarray(0.0), damping=jnp.asarray(0.0), friction=jnp.asarray(0.0))
+    sz = scene.apply_params(sc, p.replace(body_pairs=(zeros,)))
+    assert [float(getattr(sz.body_pairs[0], f)) for f in ("stiffness", "damping", "friction")] == [0.0, 0.0, 0.0]
+    # (only the pair replaced: the same compiled rollout; a whole apply_params scene retraces)
+    qz = np.asarray(roll(sc.replace(body_pairs=(rc.apply_params(sc.body_pairs[0], zeros),)), st))
     q0 = np.asarray(roll(sc0, st0))
     np.testing.assert_array_equal(qz, q0)
     assert q0[-1, 1] < qs[-1, 1] - 1e-3  # without contact the box falls further
     with pytest.raises(ValueError, match=r"params.body_pairs: 0 entries for 1"):
         scene.apply_params(sc, p.replace(body_pairs=()))
+    assert roll._cache_size() == 2  # pairs, no pairs
     with pytest.raises(ValueError, match=r"params.body_pairs\[0\].friction: expected shape \(\)"):
         scene.apply_params(sc, p.replace(body_pairs=(p.body_pairs[0].replace(friction=jnp.zeros(2)),)))
