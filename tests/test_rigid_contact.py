@@ -37,18 +37,19 @@ FD_TOL = 1e-5
 FD_STEP = 1e-6
 
 
-def _free_box(name, pos, half, mass, quat=(1, 0, 0, 0), extra_geoms=(), dt=DT, gravity=(0, -G, 0), children=()):
+def _free_box(name, pos, half, mass, quat=(1, 0, 0, 0), extra_geoms=(), dt=DT, gravity=(0, -G, 0), children=(),
+              dtype=None):
     h = np.asarray(half, float)
     inertia = mass / 3.0 * np.array([h[1] ** 2 + h[2] ** 2, h[0] ** 2 + h[2] ** 2, h[0] ** 2 + h[1] ** 2])
     root = ab.BodySpec(name=name, pos=tuple(pos), quat=tuple(quat), mass=mass, inertia=tuple(inertia),
                        joints=[ab.JointSpec("free")],
                        geoms=[ab.GeomSpec("box", size=tuple(h), friction=0.5)] + list(extra_geoms))
-    return ab.build_model([root, *children], dt=dt, gravity=gravity)
+    return ab.build_model([root, *children], dt=dt, gravity=gravity, dtype=dtype)
 
 
-def _fixed_box(half, pos=(0, 0, 0), dt=DT):
+def _fixed_box(half, pos=(0, 0, 0), dt=DT, dtype=None):
     return ab.build_model([ab.BodySpec(name="base", mass=0.0)],
-                          world_geoms=[ab.GeomSpec("box", size=tuple(half), pos=tuple(pos))], dt=dt)
+                          world_geoms=[ab.GeomSpec("box", size=tuple(half), pos=tuple(pos))], dt=dt, dtype=dtype)
 
 
 def _totals(f, links):
@@ -108,15 +109,18 @@ def test_wrenches_balance_linear_and_angular_momentum():
 # ---------------------------------------------------------------------------
 
 
-def test_box_rests_at_analytic_penetration():
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_box_rests_at_analytic_penetration(dtype):
+    """Also float32 (the runtime default): the dtype is kept and the penetration within the same bound
+    (2e-4 relative seen in float32, 1e-13 in float64)."""
     k, c, half, mass = 6e4, 200.0, 0.05, 1.0
-    box = _free_box("box", (0, 0.1 + half, 0), (half,) * 3, mass)
-    table = _fixed_box((0.2, 0.1, 0.2))
+    box = _free_box("box", (0, 0.1 + half, 0), (half,) * 3, mass, dtype=dtype)
+    table = _fixed_box((0.2, 0.1, 0.2), dtype=dtype)
     pair = rc.build_pair(rc.BodyPair(a=0, a_geoms=(0,), b=1, b_geom=0, stiffness=k, damping=c,
                                      points_per_geom=96), [box, table])
-    w, p = np.asarray(pair.sample_weights), np.asarray(pair.sample_points)
-    frac = w[p[:, 1] < -half + 1e-9].sum()  # the bottom face's share of the area: 1/6
-    assert abs(frac - 1 / 6) < 1e-12
+    w, p = np.asarray(pair.sample_weights, float), np.asarray(pair.sample_points, float)
+    frac = w[p[:, 1] < -half + 1e-6].sum()  # the bottom face's share of the area: 1/6
+    assert abs(frac - 1 / 6) < 1e-6
     pred = mass * G / (k * frac) + 0.5 * rc.DEFAULT_RAMP_WIDTH
     sb = art.init_state(table)
 
@@ -128,6 +132,8 @@ def test_box_rests_at_analytic_penetration():
         return jax.lax.scan(body, sa, None, length=1000)[0]
 
     s = settle(art.init_state(box))
+    fa, fb = jax.eval_shape(lambda s: rc.pair_wrenches(pair, box, s, table, sb), s)  # traced only (no eager ops)
+    assert fa.dtype == fb.dtype == s.q.dtype == dtype and pair.sample_points.dtype == dtype
     pen = 0.1 - (float(s.q[1]) - half)
     assert abs(pen - pred) <= REST_TOL * pred, (pen, pred)
     assert np.abs(np.asarray(s.qd)).max() < 1e-4
