@@ -409,7 +409,11 @@ def sample_forces(pair: PairModel, model_a: articulated.ArticulatedModel, links_
       dict of ``x`` (n_samples, 3) world sample positions [m], ``penetration``
       (n_samples,) δ = −d [m], ``normal`` (n_samples, 3) b's outward normal,
       ``normal_force`` (n_samples,) f_n ≥ 0 [N], ``force`` (n_samples, 3) the
-      force on a at each sample [N] (b gets its opposite), world frame.
+      force on a at each sample [N] (b gets its opposite), world frame;
+      and what the stability bounds (module docstring) need: ``stiffness``
+      (n_samples,) the local normal stiffness k w ρ'(δ) [N/m] and
+      ``friction_slope`` (n_samples,) ∂|f_t|/∂|v_t| = μ f_n v_s² / (|v_t|² + v_s²)^{3/2}
+      [N·s/m] (their sums over the samples on one body are its K and C).
     """
     la, lb = _links(model_a, links_a), _links(model_b, links_b)
     gi = np.asarray(pair.sample_geom, int)
@@ -430,8 +434,10 @@ def sample_forces(pair: PairModel, model_a: articulated.ArticulatedModel, links_
     vt = vrel - vn[:, None] * n
     fn = pair.stiffness * w * rho + pair.damping * w * slope * jnp.maximum(-vn, 0.0)
     vs = pair.slip_velocity.astype(dtype)
-    ft = -(pair.friction * fn / jnp.sqrt(jnp.sum(vt * vt, -1) + vs * vs))[:, None] * vt
-    return dict(x=x, penetration=-d, normal=n, normal_force=fn, force=fn[:, None] * n + ft)
+    root = jnp.sqrt(jnp.sum(vt * vt, -1) + vs * vs)
+    ft = -(pair.friction * fn / root)[:, None] * vt
+    return dict(x=x, penetration=-d, normal=n, normal_force=fn, force=fn[:, None] * n + ft,
+                stiffness=pair.stiffness * w * slope, friction_slope=pair.friction * fn * vs * vs / root ** 3)
 
 
 def pair_wrenches(pair: PairModel, model_a: articulated.ArticulatedModel, links_a,

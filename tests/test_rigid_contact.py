@@ -129,9 +129,14 @@ def test_box_rests_at_analytic_penetration(dtype):
         def body(s, _):
             fa, _ = rc.pair_wrenches(pair, box, s, table, sb)
             return art.step(box, s, None, fa), None
-        return jax.lax.scan(body, sa, None, length=1000)[0]
+        s = jax.lax.scan(body, sa, None, length=1000)[0]
+        return s, rc.sample_forces(pair, box, s, table, sb)
 
-    s = settle(art.init_state(box))
+    s, sf = settle(art.init_state(box))
+    # the diagnostics of the bounds: the in-contact stiffness is the bottom face's k/6 (past the ramp),
+    # the friction slope mu f_n / v_s at rest (v_t = 0), i.e. mu m g / v_s in all
+    assert abs(float(jnp.sum(sf["stiffness"])) - k * frac) <= 1e-6 * k * frac
+    assert abs(float(jnp.sum(sf["friction_slope"])) - 0.5 * mass * G / 1e-2) <= 1e-3 * 0.5 * mass * G / 1e-2
     fa, fb = jax.eval_shape(lambda s: rc.pair_wrenches(pair, box, s, table, sb), s)  # traced only (no eager ops)
     assert fa.dtype == fb.dtype == s.q.dtype == dtype and pair.sample_points.dtype == dtype
     pen = 0.1 - (float(s.q[1]) - half)
