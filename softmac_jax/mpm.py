@@ -37,7 +37,8 @@ Materials (per particle, several in one scene):
   (Stomakhin et al. 2012).
 * ``NEO_HOOKEAN``: tau = mu (F F^T - I) + lam log(J) I.
 * ``PLASTIC``: von Mises return mapping in log principal strain
-  (eps_hat = eps - mean eps; project when |eps_hat| > tau_y / (2 mu)),
+  (eps_hat = eps - mean eps; project when |eps_hat| > tau_y / (2 mu), i.e. onto
+  |dev tau_H| = tau_y with the Frobenius norm: uniaxial yield at sqrt(3/2) tau_y in 3D),
   fixed-corotated stress on the projected F (as in the SoftMAC taco task).
 * ``LIQUID``: weakly compressible, mu = 0, tau = lam J (J - 1) I plus an
   optional deviatoric viscous stress eta J (C + C^T - 2/d tr C I);
@@ -149,7 +150,10 @@ class MaterialParams:
       E:              (n_mat,) Young's modulus [Pa]
       nu:             (n_mat,) Poisson ratio, in (-1, 0.5)
       rho:            (n_mat,) density [kg/m^d]
-      yield_stress:   (n_mat,) von Mises yield stress tau_y [Pa] (PLASTIC)
+      yield_stress:   (n_mat,) von Mises yield stress tau_y [Pa] (PLASTIC): the
+                      bound on the Frobenius norm |dev tau_H| of the deviatoric
+                      Hencky stress tau_H = 2 mu eps + lam tr(eps) I, so the
+                      uniaxial yield stress is sqrt(3/2) tau_y in 3D (sqrt(2) tau_y in 2D)
       friction_angle: (n_mat,) Drucker-Prager friction angle [deg] (SAND)
       viscosity:      (n_mat,) dynamic viscosity [Pa s] (LIQUID)
     """

@@ -13,7 +13,7 @@ Conventions the references follow (from the mpm module docstring):
   lam = E nu / ((1 + nu)(1 - 2 nu)).
 * von Mises: the yield surface is |dev tau_H| = tau_y with tau_H = 2 mu eps + lam tr(eps) I
   the Hencky stress of the log principal strain eps (Frobenius norm, so the uniaxial
-  yield stress is sqrt(3/2) tau_y); the stress of the projected F is fixed corotated.
+  yield stress is sqrt(3/2) tau_y in 3D); the stress of the projected F is fixed corotated.
 * Drucker-Prager (Klar et al. 2016): cone |dev tau_H| <= -alpha tr(tau_H) with
   alpha = sqrt(2/3) 2 sin(phi) / (3 - sin(phi)); tr(eps) >= 0 goes to the apex
   (F -> U V^T, tau = 0).
@@ -446,6 +446,18 @@ def _exact_sdf(mesh, x):
     return sign * dist, grad
 
 
+_local_sdf = jax.jit(sdf.local_sdf)
+_LOOKUP_ROWS = 8192  # queries are padded to this many rows: one compilation per grid
+
+
+def _lookup(grid, x):
+    """(d (n,), n (n, 3)) of ``sdf.local_sdf(grid, x)`` as numpy."""
+    assert len(x) <= _LOOKUP_ROWS
+    xp = np.concatenate([x, np.broadcast_to(x[:1], (_LOOKUP_ROWS - len(x), 3))])
+    d, n = _local_sdf(grid, jnp.asarray(xp))
+    return np.asarray(d)[: len(x)], np.asarray(n)[: len(x)]
+
+
 def _grid_points(grid, n, rng):
     lo = np.asarray(grid.lower)
     hi = lo + SDF_DX * (np.asarray(grid.dist.shape) - 1)
@@ -479,7 +491,7 @@ def test_mesh_sdf_icosphere_trilinear_bound(icosphere_sdf):
     x = _grid_points(grid, 3000, np.random.default_rng(300))
     x = x[np.linalg.norm(x, axis=1) > np.sqrt(3) * SDF_DX + 0.02]
     d_exact, _ = _exact_sdf(mesh, x)
-    d, _ = (np.asarray(a) for a in sdf.local_sdf(grid, jnp.asarray(x)))
+    d, _ = _lookup(grid, x)
     err = d - d_exact
     bound = SDF_DX**2 / (4 * (np.linalg.norm(x, axis=1) - np.sqrt(3) * SDF_DX)) + (R - r_in)
     assert len(x) > 2000 and np.sum(d_exact < 0) > 100 and np.sum(d_exact > 0) > 1000
@@ -503,7 +515,7 @@ def test_mesh_sdf_icosphere_normals(icosphere_sdf):
     x = _grid_points(grid, 3000, np.random.default_rng(301))
     d_exact, n_exact = _exact_sdf(mesh, x)
     keep = d_exact >= 2 * SDF_DX
-    _, n = sdf.local_sdf(grid, jnp.asarray(x[keep]))
+    _, n = _lookup(grid, x[keep])
     err = np.linalg.norm(np.asarray(n) - n_exact[keep], axis=1)
     bound = 1.5 * SDF_DX / (d_exact[keep] - np.sqrt(3) * SDF_DX) + 2 * np.sqrt(TRIMESH_D2_TIE) / d_exact[keep]
     assert keep.sum() > 500
@@ -514,7 +526,7 @@ def test_mesh_sdf_icosphere_normals(icosphere_sdf):
 def box_mesh_sdf(tmp_path_factory):
     h = np.array([0.1, 0.05, 0.15])
     mesh = trimesh.creation.box(extents=2 * h)
-    grid = sdf.mesh_sdf(mesh, dx=SDF_DX, margin=SDF_MARGIN, cache_dir=tmp_path_factory.mktemp("box"))
+    grid = sdf.mesh_sdf(mesh, dx=SDF_DX, margin=2 * SDF_MARGIN, cache_dir=tmp_path_factory.mktemp("box"))
     return h, mesh, grid
 
 
@@ -543,7 +555,7 @@ def test_mesh_sdf_box_faces_exact(box_mesh_sdf):
     on[np.arange(600), k_on] = np.sign(on[np.arange(600), k_on]) * h[k_on]  # on a face
     x = np.concatenate([x, on])
     d_exact, _ = _exact_sdf(mesh, x)
-    d, n = (np.asarray(a) for a in sdf.local_sdf(grid, jnp.asarray(x)))
+    d, n = _lookup(grid, x)
     total = 0
     for k in range(3):
         sel = _face_region(x, h, k, SDF_DX)
@@ -557,6 +569,35 @@ def test_mesh_sdf_box_faces_exact(box_mesh_sdf):
         np.testing.assert_allclose(n[sel], e_k, rtol=0, atol=1e-12, err_msg=f"face {k} normal")
     assert total > 800 and np.sum(_face_region(on, h, 0, SDF_DX) | _face_region(on, h, 1, SDF_DX)
                                   | _face_region(on, h, 2, SDF_DX)) > 150
+
+
+def test_mesh_sdf_box_edges_second_order(box_mesh_sdf):
+    """Outside an edge of the box (whole cell in the edge's region, >= 4 cm from it) the
+    SDF is the 2D distance rho to the edge line: d = rho, n = (x - c)/rho.  Trilinear
+    interpolation error bounds, from its axis-wise dx^2/8 max |d_kk f|:
+    0 <= I d - d <= dx^2/8 * tr(Hess d) = dx^2 / (8 rho_min) (Hessian eigenvalues 0, 0,
+    1/rho; >= 0 by convexity), and |n_I - n| <= 2 * dx^2/8 * 2 * sqrt(4/3) / rho_min^2
+    (|d_kk n| <= sqrt(4/3)/rho^2 on each of the two cross-section axes; 2 for the
+    renormalisation), rho_min = rho - sqrt(2) dx.  Closed form and trimesh agree."""
+    h, mesh, grid = box_mesh_sdf
+    x = _grid_points(grid, 6000, np.random.default_rng(303))
+    q = np.abs(x) - h
+    out = q > SDF_DX  # whole cell beyond the face plane, per axis
+    edge = (out.sum(axis=1) == 2) & np.all(out | (q < -SDF_DX), axis=1)
+    x, q = x[edge], q[edge]
+    rho = np.linalg.norm(np.maximum(q, 0), axis=1)
+    far = rho >= 0.04
+    x, q, rho = x[far], q[far], rho[far]
+    n_exact = np.sign(x) * np.maximum(q, 0) / rho[:, None]
+    d, n = _lookup(grid, x)
+    rho_min = rho - np.sqrt(2) * SDF_DX
+    err = d - rho
+    assert len(x) > 100
+    assert np.all(np.abs(_exact_sdf(mesh, x)[0] - rho) <= 1e-12 + TRIMESH_D2_TIE / rho)
+    assert err.min() >= -1e-12 and np.all(err <= SDF_DX**2 / (8 * rho_min)), f"{np.max(err * 8 * rho_min) / SDF_DX**2}"
+    n_err = np.linalg.norm(n - n_exact, axis=1)
+    n_bound = 2 * SDF_DX**2 / 8 * 2 * np.sqrt(4 / 3) / rho_min**2
+    assert np.all(n_err <= n_bound), f"max normal error/bound {np.max(n_err / n_bound):.3f}"
 
 
 def test_mesh_sdf_nodes_exact_small_box():
