@@ -16,8 +16,10 @@ Parts (float64 for the physics figures, the runtime default float32 for the cost
   (half 2 x 2 x 4 cm) under gravity, 0.8 s: measured total normal force per finger, creep of the
   box relative to the hand over 0.2..0.45 s vs the analytic creep at that force, and when the box
   starts to spin (|omega| > 0.1 rad/s: the explicit contact's flutter), per (mu, v_s, k, c).
-* ``cost``: jitted ``pair_wrenches`` per call vs the number of samples, and one Panda +
-  box step with and without the pair (float32), with the load average.
+* ``cost``: jitted ``pair_wrenches`` per call vs the number of samples, one Panda + box step
+  with and without the pair (the pair computing both systems' link states again, as a direct
+  loop does), the Panda pair from given LinkStates (what a scene step adds) and the Panda's
+  ``link_states`` for scale (float32), with the load average.
 
     python benchmarks/rigid_contact.py [--quick]
 """
@@ -277,6 +279,21 @@ def cost(quick: bool) -> dict:
         t = timeit(lambda: jax.block_until_ready(f(sp, spb)), repeat=5)
         rows.append(dict(what=f"panda + box step, {'with' if with_pair else 'without'} the pair",
                          n_samples=pair.n_samples if with_pair else 0, us_per_call=t / 100 * 1e6, loadavg=_load()))
+    # what a scene step adds: the pair from the link states it already has (scene.step computes them once)
+    la, lb = art.link_states(panda, sp), art.link_states(pbox, spb)
+    f = jax.jit(lambda p, la, lb: rc.pair_wrenches(p, panda, la, pbox, lb))
+    t = timeit(lambda: jax.block_until_ready(f(pair, la, lb)), repeat=20)
+    rows.append(dict(what="pair_wrenches panda pads on box, from LinkStates", n_samples=pair.n_samples,
+                     us_per_call=t * 1e6, loadavg=_load()))
+    f = jax.jit(lambda x: x + 1)
+    x0 = jnp.zeros(3, f32)
+    t = timeit(lambda: jax.block_until_ready(f(x0)), repeat=20)
+    rows.append(dict(what="a trivial jitted call (dispatch, for scale)", n_samples=0, us_per_call=t * 1e6,
+                     loadavg=_load()))
+    f = jax.jit(lambda sa: art.link_states(panda, sa))
+    t = timeit(lambda: jax.block_until_ready(f(sp)), repeat=20)
+    rows.append(dict(what="articulated.link_states panda (for scale)", n_samples=0, us_per_call=t * 1e6,
+                     loadavg=_load()))
     return dict(dtype="float32", rows=rows)
 
 
