@@ -939,7 +939,7 @@ def _closest_points_trimesh(mesh, pts: np.ndarray, chunk: int = 16384):
     ``trimesh.proximity.closest_point`` itself treats two candidates whose squared
     distances differ by less than ``tol.merge`` (1e-8 m²) as tied and may return the
     farther one, off by up to 1e-8 m² / d (1e-4 m on the surface); here the nearest
-    candidate is taken exactly (``_closest_on_triangles``, float64).  The candidates
+    candidate is taken exactly (float64, the first of exact ties).  The candidates
     (``trimesh.proximity.nearby_faces``) hold every triangle within the nearest vertex's
     distance, so they contain the closest one.
     """
@@ -953,11 +953,11 @@ def _closest_points_trimesh(mesh, pts: np.ndarray, chunk: int = 16384):
         counts = np.asarray([len(c) for c in cand])
         flat = np.concatenate(cand).astype(np.int64)
         rows = np.repeat(np.arange(len(p)), counts)
-        t = tris[flat]
-        cp = _closest_on_triangles(p[rows], t[:, 0], t[:, 1], t[:, 2])
+        cp = trimesh.triangles.closest_point(tris[flat], p[rows])
         d2 = np.sum((cp - p[rows]) ** 2, axis=-1)
-        order = np.lexsort((d2, rows))  # by point, nearest candidate first
-        first = order[np.concatenate([[0], np.cumsum(counts)[:-1]])]
+        best = np.minimum.reduceat(d2, np.concatenate([[0], np.cumsum(counts)[:-1]]))
+        hit = np.flatnonzero(d2 == best[rows])
+        first = hit[np.unique(rows[hit], return_index=True)[1]]  # one per point, in order
         out.append((cp[first], np.sqrt(d2[first]), flat[first]))
     return tuple(np.concatenate([o[i] for o in out]) for i in range(3))
 
