@@ -334,12 +334,14 @@ def p2g_scene(request):
     rng = np.random.default_rng(200 + d)
     ng = P2G_GRID[d]
     dx = 1.0 / ng
-    x = rng.uniform(2 * dx, (ng - 3) * dx, (P2G_N, d))  # the interior of the 3-node wall band
+    origin = rng.uniform(-0.5, 0.5, d)  # node 0 off the world origin (not on a multiple of dx)
+    x = origin + rng.uniform(2 * dx, (ng - 3) * dx, (P2G_N, d))  # the interior of the 3-node wall band
     vol = rng.uniform(0.5, 1.5, P2G_N) * (dx / 2) ** d
     mat = rng.integers(0, 3, P2G_N)
     group = rng.integers(-1, 2, P2G_N)
     model = mpm.make_model(dim=d, n_grid=ng, dt=1e-3, materials=P2G_MATS, particle_x=x, particle_vol=vol,
-                           particle_material=mat, particle_group=group, n_groups=2, particle_shards=1)
+                           particle_material=mat, particle_group=group, n_groups=2, particle_shards=1,
+                           domain_lo=origin)
     v = rng.normal(0, 1.0, (P2G_N, d))
     C = rng.normal(0, 5.0, (P2G_N, d, d))
     F = np.stack([_from_log_strain(rng, rng.normal(0, 0.15, d)) for _ in range(P2G_N)])
@@ -348,7 +350,7 @@ def p2g_scene(request):
     tau = np.stack([_ref_tau(P2G_MATS[m]["kind"], F[p], mu, lam) for p, m in enumerate(mat)])
     mass = np.asarray([P2G_MATS[m]["rho"] for m in mat]) * vol
     impulse = (np.where((group >= 0)[:, None], action[np.maximum(group, 0)], 0.0) + f_ext) * 1e-3
-    args = (np.zeros(d), dx, (ng,) * d, 1e-3, x, v, C, tau, mass, vol, impulse)
+    args = (origin, dx, (ng,) * d, 1e-3, x, v, C, tau, mass, vol, impulse)
     state = mpm.State(x=jnp.asarray(x), v=jnp.asarray(v), F=jnp.asarray(F), C=jnp.asarray(C))
     code_impulse = mpm.external_impulse(model, state, jnp.asarray(action), jnp.asarray(f_ext))
     return dict(model=model, state=state, tau=jnp.asarray(tau), impulse=code_impulse, ref=_numpy_p2g(*args),
@@ -408,7 +410,7 @@ def test_p2g_gather_overflow(p2g_scene, monkeypatch):
     s = p2g_scene
     model = s["model"].replace(p2g_mode="gather")
     d = model.dim
-    base = np.floor(np.asarray(s["state"].x) / model.dx - 0.5).astype(int)
+    base = np.floor((np.asarray(s["state"].x) - np.asarray(model.origin)) / model.dx - 0.5).astype(int)
     _, counts = np.unique(base, axis=0, return_counts=True)
     fullest = int(counts.max())
     assert fullest >= 2
