@@ -518,6 +518,7 @@ def test_mesh_sdf_icosphere_normals(icosphere_sdf):
     d_exact, n_exact = _exact_sdf(mesh, x)
     keep = d_exact >= 2 * SDF_DX
     _, n = _lookup(grid, x[keep])
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, rtol=0, atol=1e-12)  # unit normals
     err = np.linalg.norm(np.asarray(n) - n_exact[keep], axis=1)
     bound = 1.5 * SDF_DX / (d_exact[keep] - np.sqrt(3) * SDF_DX) + 2 * np.sqrt(TRIMESH_D2_TIE) / d_exact[keep]
     assert keep.sum() > 500
@@ -597,6 +598,7 @@ def test_mesh_sdf_box_edges_second_order(box_mesh_sdf):
     assert len(x) > 100
     assert np.all(np.abs(_exact_sdf(mesh, x)[0] - rho) <= 1e-12 + TRIMESH_D2_TIE / rho)
     assert err.min() >= -1e-12 and np.all(err <= SDF_DX**2 / (8 * rho_min)), f"{np.max(err * 8 * rho_min) / SDF_DX**2}"
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, rtol=0, atol=1e-12)  # unit normals
     n_err = np.linalg.norm(n - n_exact, axis=1)
     n_bound = 2 * SDF_DX**2 / 8 * 2 * np.sqrt(4 / 3) / rho_min**2
     assert np.all(n_err <= n_bound), f"max normal error/bound {np.max(n_err / n_bound):.3f}"
