@@ -19,6 +19,8 @@ Registered tasks (scales ``tiny``, ``small``, ``paper``):
 
   squeeze  two-finger prismatic gripper squeezes plasticine (rigid → MPM)
   pour     free 6-DoF glass driven by wrenches pours liquid into a bowl (rigid → MPM)
+  pour_franka  Panda arm (7 joint servo targets, SGD) holding a free bottle by contact pours
+           liquid into a tank (rigid → MPM)
   door     elastic soft gripper pulls a hinged door to 45° (MPM → rigid)
   taco     two rim points of a cloth tortilla fold it over plastic fillings (cloth → MPM)
   towel    elastic soft gripper pushes a hanging towel into a rotated pose (MPM → cloth)
@@ -30,12 +32,13 @@ from softmac_jax.tasks import losses  # noqa: F401
 from softmac_jax.tasks.base import SCALES, Task, TaskConfig  # noqa: F401
 from softmac_jax.tasks.door import Door
 from softmac_jax.tasks.pour import Pour
+from softmac_jax.tasks.pour_franka import PourFranka
 from softmac_jax.tasks.squeeze import Squeeze
 from softmac_jax.tasks.taco import Taco
 from softmac_jax.tasks.towel import Towel
 
 #: Task classes by name, in the order of the paper's Fig. 7 that is implemented.
-REGISTRY = {cls.name: cls for cls in (Pour, Squeeze, Taco, Door, Towel)}
+REGISTRY = {cls.name: cls for cls in (Pour, PourFranka, Squeeze, Taco, Door, Towel)}
 
 
 def names() -> tuple:

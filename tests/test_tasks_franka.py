@@ -1,0 +1,111 @@
+"""The "pour water with Franka" task (softmac_jax.tasks.pour_franka): build, hold by contact, gradients, descent."""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from softmac_jax import articulated, scene, tasks
+from softmac_jax.tasks import pour_franka as pf
+
+
+#: The tiny tests check compiled functions against themselves (gradient vs central differences
+#: of the same program), so they compile at LLVM -O0 (as tests/test_tasks_cloth.py does).
+FAST = dict(compiler_options={"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True})
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return pf.PourFranka("tiny")
+
+
+@pytest.fixture(scope="module")
+def tiny_target(tiny, tmp_path_factory):
+    return tiny.target(tmp_path_factory.mktemp("franka_cache"))
+
+
+@pytest.fixture(scope="module")
+def tiny_vg(tiny):
+    """(params, target) -> (loss, gradient) of the tiny task, compiled once."""
+    fn = jax.jit(lambda sc, s0, p, tg: jax.value_and_grad(lambda q: tiny.loss(q, tg, sc, s0))(p), **FAST)
+    return lambda p, tg: fn(tiny.scene, tiny.state0, p, tg)
+
+
+def test_registry_and_paper_scale_builds():
+    assert "pour_franka" in tasks.names()
+    task = tasks.make("pour_franka", scale="paper")
+    assert task.scene.mpm.n_particles == 5000 and task.n_steps == 1500
+    assert task.init_params().shape == (50, 7) and task.init_params().dtype == jnp.float64
+    panda, bottle = task.scene.bodies
+    assert panda.n_u == 9 and bottle.jnt_type == (articulated.FREE,)
+    assert len(task.scene.body_pairs) == 1 and task.scene.body_pairs[0].b == 1
+
+
+def test_grasp_pads_straddle_the_neck(tiny):
+    """At q0 the two fingertip pads touch the groove from opposite sides, centred on the grasp point."""
+    panda = tiny.scene.bodies[0]
+    pos, _ = articulated.geom_poses(panda, tiny.state0.bodies[0])
+    left, right = (np.asarray(pos[panda.geom_index(g)]) for g in ("left_pad4", "right_pad4"))
+    rot = pf.hand_rotation()
+    half = 0.0076  # pad half-thickness along the closing axis
+    # pad centres: one groove radius plus a half-thickness from the bottle axis, on the hand's y axis
+    for p, s in ((left, 1.0), (right, -1.0)):
+        d = rot.T @ (p - np.asarray(pf.GRASP_POINT))
+        assert abs(d[0]) < 1e-6 and abs(d[1] - s * (pf.NECK_RADIUS + half)) < 1e-4
+        assert abs(d[2]) < 0.004  # the contact line lies within the pad (half-extent 8.25 mm)
+    rel = np.asarray(pf.bottle_in_hand(tiny.scene, tiny.state0))
+    np.testing.assert_allclose(rel, [-pf.GRASP_Y, 0.0, pf.GRASP_DEPTH], atol=1e-9)
+
+
+def test_hold_by_contact_through_a_pour_tilt():
+    """Tiny scale, 0.5 s: the bottle, held only by the pads' penalty contact, follows a lift and a
+    143° wrist turn; the rollout is finite, the bottle's origin drifts less than 1.5 cm in the
+    hand frame and the bottle really turns past 100°."""
+    cfg = dataclasses.replace(pf.PourFranka.configs["tiny"], n_steps=500, steps_per_segment=50, loss_start=500,
+                              loss_stride=10, pose_times=(0.02, 0.1, 0.45), lift=0.03, tilt=2.5,
+                              points_per_geom=300)
+
+    class Long(pf.PourFranka):
+        configs = {"tiny": cfg}
+
+    task = Long("tiny")
+    sc = task.scene
+
+    @functools.partial(jax.jit, **FAST)
+    def run(sc, s0, acts):
+        final, rel = scene.rollout(sc, s0, acts, observe=lambda s: pf.bottle_in_hand(sc, s))
+        return final, rel
+
+    final, rel = run(sc, task.state0, task.target_actions(sc))
+    for leaf in jax.tree.leaves(final):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    rel0 = np.asarray(pf.bottle_in_hand(sc, task.state0))
+    slip = np.linalg.norm(np.asarray(rel) - rel0, axis=-1)
+    assert slip.max() < 0.015, slip.max()
+    axis = np.asarray(articulated.link_states(sc.bodies[1], final.bodies[1]).rot[0])[:, 1]
+    assert np.degrees(np.arccos(axis[1])) > 100.0
+
+
+def test_tiny_gradient_matches_central_differences(tiny, tiny_target, tiny_vg):
+    p = tiny.init_params()
+    loss, g = tiny_vg(p, tiny_target)
+    v = jnp.asarray(np.random.default_rng(0).normal(size=p.shape))
+    eps = 1e-5
+    fd = (float(tiny_vg(p + eps * v, tiny_target)[0]) - float(tiny_vg(p - eps * v, tiny_target)[0])) / (2 * eps)
+    ad = float(jnp.vdot(g, v))
+    assert np.isfinite(float(loss)) and abs(ad) > 0
+    assert abs(ad - fd) <= 1e-4 * abs(fd), (ad, fd)
+
+
+def test_tiny_iterations_lower_the_loss(tiny, tiny_target, tiny_vg):
+    p = tiny.init_params()
+    opt = tiny.init_opt_state(p)
+    losses = []
+    for _ in range(4):
+        loss, g = tiny_vg(p, tiny_target)
+        losses.append(float(loss))
+        p, opt = tiny.update(p, opt, g)
+    assert losses[-1] < losses[0], losses
