@@ -104,6 +104,29 @@ def test_wrenches_balance_linear_and_angular_momentum():
         assert float(jnp.max(jnp.abs(dT))) <= MOMENTUM_TOL * float(fmax) * (1 + np.abs(qa[:3]).max())
 
 
+def test_sampled_world_geom_takes_no_load():
+    """A geom fixed in the world as the sampled side: its system gets no load, the queried free box
+    gets minus the sum of the sample forces (upward here) and their torque about its COM."""
+    table = _fixed_box((0.2, 0.1, 0.2))
+    box = _free_box("box", (0.03, 0.1 + 0.05 - 1e-3, -0.02), (0.05,) * 3, 1.0)
+    pair = rc.build_pair(rc.BodyPair(a=0, a_geoms=(0,), b=1, b_geom=0, stiffness=1e4, friction=0.5,
+                                     points_per_geom=600), [table, box])
+
+    @jax.jit
+    def run(sb):
+        la, lb = art.link_states(table, art.init_state(table)), art.link_states(box, sb)
+        sf = rc.sample_forces(pair, table, la, box, lb)
+        fa, fb = rc.pair_wrenches(pair, table, la, box, lb)
+        return fa, fb, sf, lb.com[0]
+
+    fa, fb, sf, com = run(art.init_state(box, qd=[0.1, -0.05, 0.0, 0.0, 0.2, 0.0]))
+    f = sf["force"]
+    assert int(jnp.sum(sf["normal_force"] > 0)) > 0 and float(fb[0, 1]) > 0
+    np.testing.assert_array_equal(np.asarray(fa), 0.0)
+    np.testing.assert_allclose(fb[0, :3], -jnp.sum(f, 0), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(fb[0, 3:], -jnp.sum(jnp.cross(sf["x"] - com, f), 0), rtol=1e-10, atol=1e-12)
+
+
 # ---------------------------------------------------------------------------
 # 2. static rest
 # ---------------------------------------------------------------------------
