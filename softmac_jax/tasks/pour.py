@@ -36,7 +36,7 @@ w_pose (y_glass − 0.4)² + w_vel (|v_glass|² + 0.1 |ω_glass|²)`` with the
 reference's weights divided by its 5000 particles (Chamfer here is a mean, the
 reference sums): w_pose = 1e5 / 5000 = 20 [1/m²], w_vel = 1 / 5000.  Adam,
 betas (0, 0.999), lr 1e-2 for the force and 3e-3 for the torque (the
-reference's; small scale: 0.25 and 0.075, for its fewer iterations).
+reference's; small scale: 0.15 and 0.045, for its fewer iterations).
 
 Target (made here, cached): the liquid at the end of a forward run in which the
 glass's wrench comes from a PD controller (gains in :class:`PourConfig`) that
@@ -61,8 +61,11 @@ Deviations from the reference code, and why:
   torque gradient is a wrong step of full size; float64 gives the descent
   direction (the measurement is in docs/tasks.md).
 
-The small scale crops the grid around glass and bowl (dx = 1/32), uses 1,000
-particles, an MPM step of 2e-3 s and a 1.5 s episode (75 segments × 10 steps).
+The small scale crops the grid around glass and bowl (dx = 1/32), uses 500
+particles (about 14 per cell of the filled glass), an MPM step of 3e-3 s and a
+1.35 s episode (30 segments × 15 steps): the glass moves over 0.05–0.45 s,
+tilts until 0.8 s, and the loss frames are steps 360, 370, …, 450 (1.08–1.35 s).
+Adam lr 0.15 N (force) and 0.045 N·m (torque), 8 iterations.
 """
 
 from __future__ import annotations
@@ -184,9 +187,9 @@ class Pour(Task):
     configs = {
         "paper": PourConfig(n_steps=3000, steps_per_segment=20, loss_start=2000, loss_stride=20, checkpoint=50,
                             lr=1e-2, lr_torque=3e-3, betas=(0.0, 0.999), iters=20, dtype="float64"),
-        "small": PourConfig(band_capacity=0.0, dx=1 / 32, crop=True, n_particles=1000, dt=2e-3, n_steps=750,
-                            steps_per_segment=10, loss_start=500, loss_stride=10, checkpoint=25, lr=0.25,
-                            lr_torque=0.075, betas=(0.0, 0.999), pose_times=(0.1, 0.5, 0.9), iters=20,
+        "small": PourConfig(band_capacity=0.0, dx=1 / 32, crop=True, n_particles=500, dt=3e-3, n_steps=450,
+                            steps_per_segment=15, loss_start=360, loss_stride=10, checkpoint=25, lr=0.15,
+                            lr_torque=0.045, betas=(0.0, 0.999), pose_times=(0.05, 0.45, 0.8), iters=8,
                             dtype="float64"),
         "tiny": PourConfig(band_capacity=0.0, dx=1 / 16, crop=True, n_particles=64, dt=2e-3, n_steps=8,
                            steps_per_segment=2, loss_start=4, loss_stride=2, checkpoint="none", lr=4e-2,
