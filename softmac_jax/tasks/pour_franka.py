@@ -19,7 +19,7 @@ Scene (world y-up, metres):
   (cylinder r_out 0.0725 / r_in 0.0625, y −0.173…0.204, neck r 0.041 / 0.028)
   **scaled by 0.8** (:data:`BOTTLE_SCALE`): the Panda's pads open to 0.08 m and
   the unscaled neck is 0.082 m across.  The neck carries two rings (a support
-  collar below and a lip ring above, r 0.037 m) with a groove of r 0.0328 m
+  collar below and a lip ring above, r 0.0355 m) with a groove of r 0.0328 m
   between them that just fits the pads: the pads close on the groove and the
   rings rest on the pads' faces, so the bottle's weight along its axis and the
   gravity torque of the tilt are carried by normal contact (form closure), not
@@ -73,13 +73,14 @@ Deviations (none of this is in the reference code, which lacks the task):
   line contact of the cylindrical neck on the flat pads, friction alone holds
   the tilt's gravity torque only through a lever of one neck radius, and the
   regularised friction's stability bound (explicit step: μN/v_s < 2m/dt)
-  makes the hold creep at about g·dt·L/(2 r²) rad/s ≈ 1 rad/s; with the rings
+  lets the hold creep at a rate of order g·dt·L/(2 r²) rad/s (L the COM's
+  distance from the grasp, r the neck radius); with the rings
   the load is carried by normal contact.
 * The shoulder, neck height and ring sizes are chosen here (§5.7 gives only the
   radii and the height range), and so are the masses and the tank.
 * Time step 1e-3 s at the small and paper scales: the pads' penalty needs
-  k = 2e6 N/m to carry the tilt with about a degree of rotation in the hand,
-  and at 2e-3 s that stiffness diverges (the explicit bound m (2/dt)²).
+  k = 2e6 N/m to carry the tilt, and at 2e-3 s that stiffness diverges (the
+  explicit bound m (2/dt)²).
 * The tank stands under the bottle's start (its rim below the bottle's
   bottom): moving the bottle along the fingers' closing axis loads the two
   finger servos (together 2 × 350 N/m) with its inertia.
