@@ -153,12 +153,13 @@ def test_gradients_vs_central_differences(kind):
     shapes = [cx.shape, cv.shape, v.shape, cx.shape, v.shape, v.shape]
     du = tuple(jnp.asarray(rng.normal(size=sh)) for sh in shapes)
     du = (du[0] * 1e-3,) + du[1:]  # mesh perturbation direction small next to the faces
-    f = jax.jit(lambda a, b, c: _loss(kind, a, b, c, du))
-    g = jax.jit(jax.grad(lambda t: _loss(kind, t[0], t[1], t[2], du)))(jnp.zeros(3))
+    # one compilation: the FD values are the loss output of the same value-and-gradient program
+    vg = jax.jit(jax.value_and_grad(lambda t: _loss(kind, t[0], t[1], t[2], du)))
+    _, g = vg(jnp.zeros(3))
     for i in range(3):
         e = np.zeros(3)
         e[i] = FD_STEP
-        fd = (f(*e) - f(*(-e))) / (2 * FD_STEP)
+        fd = (vg(jnp.asarray(e))[0] - vg(jnp.asarray(-e))[0]) / (2 * FD_STEP)
         np.testing.assert_allclose(float(g[i]), float(fd), rtol=GRAD_RTOL, atol=1e-9 * (1 + abs(float(fd))))
         assert abs(float(g[i])) > 1e-6
 
