@@ -56,9 +56,9 @@ configure_cpu()
 #: The slowest files first (measured with --durations at HEAD), so that the two pytest-xdist
 #: workers of ``--dist loadfile`` are not left with one long file at the end. Within a file the
 #: order is unchanged; the sort is deterministic, so every worker collects the same order.
-_SLOW_FIRST = ("test_tasks.py", "test_notebooks.py", "test_tasks_cloth.py", "test_scene.py",
+_SLOW_FIRST = ("test_tasks.py", "test_notebooks.py", "test_tasks_cloth.py", "test_tasks_franka.py", "test_scene.py",
                "test_scene_cloth.py", "test_cloth_collider.py", "test_contact.py", "test_cli.py",
-               "test_cloth.py", "test_mpm.py", "test_articulated.py")
+               "test_cloth.py", "test_mpm.py", "test_articulated.py", "test_rigid_contact.py", "test_oracles.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
