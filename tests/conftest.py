@@ -10,9 +10,6 @@ cores, so that the MPM particle sharding is tested
 """
 
 import os
-import tempfile
-from pathlib import Path
-
 import pytest
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
@@ -21,24 +18,17 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-#: A persistent XLA compilation cache for one pytest run, shared by its processes, so that a
-#: program compiled in one test file (a task's loss and gradient, a rollout) is not compiled
-#: again by another file or by a jit rebuilt around the same computation: the folder
-#: ``xla-cache`` under the run's pytest base temporary directory (a fresh one per run; pytest
-#: keeps the last three runs' and deletes older ones), named in this variable, which the
-#: pytest-xdist workers, started after ``pytest_configure``, inherit. Nothing carries over
-#: between runs unless you set the variable yourself (a folder of your choice).
+#: An opt-in persistent XLA compilation cache: set this variable to a folder and the run's
+#: processes (the pytest-xdist workers inherit it) share compiled programs through it. Off by
+#: default: in full-suite runs jax's cache write aborted an xdist worker twice (a fatal C++
+#: abort while serialising a large executable, not a Python exception), on different tests.
 CACHE_VAR = "SOFTMAC_TEST_XLA_CACHE"
 
 
-@pytest.hookimpl(trylast=True)  # after pytest's tmp_path plugin has set up the base temporary directory
 def pytest_configure(config):
     path = os.environ.get(CACHE_VAR)
     if not path:
-        factory = getattr(config, "_tmp_path_factory", None)
-        base = factory.getbasetemp() if factory is not None else Path(tempfile.mkdtemp(prefix="softmac-test-"))
-        path = str(base / "xla-cache")
-        os.environ[CACHE_VAR] = path
+        return
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)  # small programs: not worth a file
