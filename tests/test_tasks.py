@@ -212,3 +212,41 @@ def test_actions_are_piecewise_constant(tiny):
         a = np.asarray(a)
         assert a.shape[0] == task.n_steps
         np.testing.assert_array_equal(a.reshape((-1, n) + a.shape[1:]), np.repeat(a[::n, None], n, axis=1))
+
+
+# ---------------------------------------------------------------------------
+# Pour: pose tracking and the in-bowl measure
+# ---------------------------------------------------------------------------
+
+
+def test_pour_fraction_in_bowl():
+    """Inside the bowl's outer surface and below its rim counts; above the rim, beside the bowl, below it not."""
+    from softmac_jax.tasks import pour
+
+    c = np.asarray(pour.BOWL_POS)
+    inside = c + np.array([[0.0, -0.07, 0.0], [0.1, 0.0, 0.0], [0.0, 0.06, 0.125], [0.08, -0.04, 0.08]])
+    outside = c + np.array([[0.0, 0.08, 0.0], [0.16, 0.0, 0.0], [0.0, -0.09, 0.0], [0.11, -0.07, 0.0]])
+    assert pour.fraction_in_bowl(inside) == 1.0
+    assert pour.fraction_in_bowl(outside) == 0.0
+    assert pour.fraction_in_bowl(np.concatenate([inside, outside[:2]])) == pytest.approx(4 / 6)
+
+
+def test_pour_target_holds_the_glass_trajectory(tiny):
+    """The target stores the controller run's glass COM and unit axis after every step; tracking
+    covers the waypoints and every loss frame."""
+    task, target, _ = tiny
+    if task.name != "pour":
+        pytest.skip("pour only")
+    t = task.n_steps
+    assert target["com"].shape == (t, 3) and target["axis"].shape == (t, 3)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(target["axis"]), axis=-1), 1.0, atol=1e-12)
+    # the tiny target trajectory barely starts within 8 steps of 2 ms: the glass is still near its start
+    assert np.max(np.abs(np.asarray(target["com"]) - np.asarray(pour_glass_pos()))) < 5e-3
+    assert task.track_frames == tuple(sorted(set(task.config.track_frames) | set(task.loss_frames)))
+    assert set(task.loss_frames) <= set(task.track_frames)
+
+
+def pour_glass_pos():
+    from softmac_jax.tasks import pour
+
+    return pour.GLASS_POS

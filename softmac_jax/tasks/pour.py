@@ -38,12 +38,22 @@ reference sums): w_pose = 1e5 / 5000 = 20 [1/m²], w_vel = 1 / 5000.  Adam,
 betas (0, 0.999), lr 1e-2 for the force and 3e-3 for the torque (the
 reference's; small scale: 0.15 and 0.045, for its fewer iterations).
 
+Pose tracking (not the reference's; small and tiny scales, off at the paper
+scale: ``w_track = w_axis = 0``): at the ``track_frames`` waypoints and at every
+loss frame, :meth:`Pour.track_loss` adds ``w_track |c − c*_k|² + w_axis
+|a − a*_k|²``, where c is the glass's COM, a its axis (local +y in the
+world) and c*_k, a*_k the target run's after the same step k (stored in the
+target).  This extends the reference's pose term (the height of the glass at
+the loss frames) to the target run's whole pose, at a few waypoints before the
+loss window as well.
+
 Target (made here, cached): the liquid at the end of a forward run in which the
 glass's wrench comes from a PD controller (gains in :class:`PourConfig`) that
 tracks a documented hand-made pose trajectory (:meth:`Pour.target_pose`):
 hold, then move the glass up and towards the bowl to (0.52, 0.40, 0.50),
-then tilt it by 120° about +z over the bowl, then hold.  The wrenches it
-applied are stored with the target.
+then tilt it by 120° about +z over the bowl, then hold.  The target holds the
+liquid's final positions ``x``, the wrenches the controller applied
+``wrench`` and the glass's COM ``com`` and axis ``axis`` after every step.
 
 Deviations from the reference code, and why:
 
@@ -55,6 +65,15 @@ Deviations from the reference code, and why:
   not used; Chamfer as a mean (see above).
 * The target is made here by a pose-tracking controller (the reference ships
   an opaque array whose generation is not in the repository).
+* Pose tracking at the small scale (above).  Why: from the hover start the
+  reference's loss (Chamfer + height + velocity) leads the optimiser to carry
+  the full glass over the bowl, barely tilted (the Chamfer falls because the
+  liquid moves towards the target, the height term is met), and nothing is
+  poured: a local minimum.  The Chamfer's gradient does not say "tilt the
+  glass earlier"; the tracking term does.  Its weights keep the Chamfer part
+  of the descent (w_track equals the height weight; the axis term is at most
+  4 w_axis per frame).  The initial actions and the optimiser stay the
+  reference's kind (hover, Adam).
 * Precision: float64 at every scale.  The liquid's gradient w.r.t. the
   torque segments does not survive float32 over the episode (the force
   segments' does), and Adam normalises each coordinate, so a wrong-signed
@@ -65,7 +84,9 @@ The small scale crops the grid around glass and bowl (dx = 1/32), uses 500
 particles (about 14 per cell of the filled glass), an MPM step of 3e-3 s and a
 1.35 s episode (30 segments × 15 steps): the glass moves over 0.05–0.45 s,
 tilts until 0.8 s, and the loss frames are steps 360, 370, …, 450 (1.08–1.35 s).
-Adam lr 0.15 N (force) and 0.045 N·m (torque), 8 iterations.
+Adam lr 0.15 N (force) and 0.045 N·m (torque), 8 iterations.  Pose tracking
+at steps 75, 150, 210, 270, 330 and the loss frames, w_track = 20 [1/m²],
+w_axis = 0.2.
 """
 
 from __future__ import annotations
@@ -81,6 +102,7 @@ import optax
 from softmac_jax import articulated, contact, mpm, scene, sdf
 from softmac_jax import articulated_build as ab
 from softmac_jax.tasks import assets, losses
+from softmac_jax.scan import checkpointed_scan
 from softmac_jax.tasks.base import Task, TaskConfig, body_links, hold
 
 GLASS_POS = (0.70, 0.3149, 0.50)
@@ -160,6 +182,10 @@ class PourConfig(TaskConfig):
       tilt:         final tilt of the target trajectory [rad] about +z.
       kp, kd:       translational PD gains of the target controller [N/m, N·s/m].
       kp_rot, kd_rot: rotational PD gains [N·m/rad, N·m·s/rad].
+      track_frames: coupled-step counts before the loss window at which only the
+                    pose-tracking term is taken (waypoints).
+      w_track, w_axis: weights of the pose-tracking term (module docstring)
+                    [1/m², 1]; 0 turns it off.
     """
 
     dx: float = 1 / 64
@@ -177,12 +203,16 @@ class PourConfig(TaskConfig):
     kp_rot: float = 8.0
     kd_rot: float = 1.0
     band_capacity: float = 0.25
+    track_frames: tuple = ()
+    w_track: float = 0.0
+    w_axis: float = 0.0
 
 
 class Pour(Task):
     """A free glass driven by world-frame wrenches pours liquid into a bowl."""
 
     name = "pour"
+    target_version = 2  # the target holds the controller run's glass trajectory
     summary = "free 6-DoF glass driven by wrenches pours liquid into a bowl (rigid -> MPM)"
     configs = {
         "paper": PourConfig(n_steps=3000, steps_per_segment=20, loss_start=2000, loss_stride=20, checkpoint=50,
@@ -190,11 +220,11 @@ class Pour(Task):
         "small": PourConfig(band_capacity=0.0, dx=1 / 32, crop=True, n_particles=500, dt=3e-3, n_steps=450,
                             steps_per_segment=15, loss_start=360, loss_stride=10, checkpoint=25, lr=0.15,
                             lr_torque=0.045, betas=(0.0, 0.999), pose_times=(0.05, 0.45, 0.8), iters=8,
-                            dtype="float64"),
+                            dtype="float64", track_frames=(75, 150, 210, 270, 330), w_track=20.0, w_axis=0.2),
         "tiny": PourConfig(band_capacity=0.0, dx=1 / 16, crop=True, n_particles=64, dt=2e-3, n_steps=8,
                            steps_per_segment=2, loss_start=4, loss_stride=2, checkpoint="none", lr=4e-2,
                            lr_torque=1.2e-2, betas=(0.0, 0.999), pose_times=(0.002, 0.008, 0.016), iters=3,
-                           dtype="float64"),
+                           dtype="float64", track_frames=(2,), w_track=20.0, w_axis=0.2),
     }
 
     # -- scene ---------------------------------------------------------------------
@@ -257,13 +287,70 @@ class Pour(Task):
 
     def observe(self, sc, state):
         links = articulated.link_states(sc.bodies[0], state.bodies[0])
-        return {"x": state.mpm.x, "com": links.com[0], "vel": links.vel[0], "ang_vel": links.ang_vel[0]}
+        return {"x": state.mpm.x, "com": links.com[0], "axis": links.rot[0][:, 1], "vel": links.vel[0],
+                "ang_vel": links.ang_vel[0]}
 
     def frame_loss(self, obs, target):
+        """The reference's frame loss: Chamfer + height term + velocity term (no pose tracking)."""
         c = self.config
         return (losses.chamfer(obs["x"], target["x"])
                 + losses.height_term(obs["com"][1], TARGET_HEIGHT, c.w_pose)
                 + c.w_vel * losses.velocity_term(obs["vel"], obs["ang_vel"], 0.1))
+
+    def track_loss(self, obs, target, k):
+        """Pose-tracking term after coupled step k + 1: ``w_track |com − com*_k|² + w_axis |a − a*_k|²``.
+
+        com*, a*: the target run's glass COM [m] and axis (its local +y in the
+        world) after each step (``target["com"]``, ``target["axis"]``, (T, 3)).
+        """
+        c = self.config
+        d = obs["com"] - target["com"][k]
+        e = obs["axis"] - target["axis"][k]
+        return c.w_track * jnp.sum(d * d) + c.w_axis * jnp.sum(e * e)
+
+    @property
+    def tracking(self) -> bool:
+        c = self.config
+        return c.w_track > 0 or c.w_axis > 0
+
+    @property
+    def track_frames(self) -> tuple:
+        """Coupled-step counts after which the pose-tracking term is taken (waypoints and loss frames)."""
+        if not self.tracking:
+            return ()
+        return tuple(sorted(set(int(k) for k in self.config.track_frames) | set(self.loss_frames)))
+
+    def loss(self, params, target, sc=None, state0=None):
+        """Σ frame_loss over ``loss_frames`` + Σ track_loss over :attr:`track_frames` (one scan)."""
+        if not self.tracking:
+            return super().loss(params, target, sc, state0)
+        sc = self.scene if sc is None else sc
+        state0 = self.state0 if state0 is None else state0
+        actions = self.actions(sc, params)
+        kind = np.zeros(self.n_steps, np.int32)  # 0: nothing, 1: tracking only, 2: frame loss + tracking
+        kind[np.asarray(self.track_frames, int) - 1] = 1
+        kind[np.asarray(self.loss_frames, int) - 1] = 2
+        remat = self.config.checkpoint != "none" and sc.substeps > 1
+        zero = jnp.zeros((), self.dtype)
+
+        def body(carry, xs):
+            st, acc = carry
+            a, kd, k = xs
+            st = scene.step(sc, st, a, remat_substeps=remat)
+
+            def track(s):
+                return self.track_loss(self.observe(sc, s), target, k).astype(zero.dtype)
+
+            def full(s):
+                obs = self.observe(sc, s)
+                return (self.frame_loss(obs, target) + self.track_loss(obs, target, k)).astype(zero.dtype)
+
+            term = jax.lax.switch(kd, (lambda s: zero, track, full), st)
+            return (st, acc + term), None
+
+        xs = (actions, jnp.asarray(kind), jnp.arange(self.n_steps))
+        (_, total), _ = checkpointed_scan(body, (state0, zero), xs, self.n_steps, self.config.checkpoint)
+        return total
 
     # -- target -----------------------------------------------------------------------
 
@@ -290,8 +377,24 @@ class Pour(Task):
         raise NotImplementedError
 
     def make_target(self) -> dict:
-        final, wrenches = _pd_run(self, self.scene, self.state0)
-        return {"x": np.asarray(final.mpm.x), "wrench": np.asarray(wrenches)}
+        """The controller run's final liquid ``x`` (n, 3), its wrenches (T, 6) and the glass's
+        COM ``com`` (T, 3) and axis ``axis`` (T, 3) after every step."""
+        final, (wrenches, com, axis) = _pd_run(self, self.scene, self.state0)
+        return {"x": np.asarray(final.mpm.x), "wrench": np.asarray(wrenches), "com": np.asarray(com),
+                "axis": np.asarray(axis)}
+
+    def fraction_in_bowl(self, x) -> float:
+        """Fraction of the particles at ``x`` (n, 3) inside the bowl's cavity (below its rim)."""
+        return fraction_in_bowl(x)
+
+
+def fraction_in_bowl(x) -> float:
+    """Fraction of the points ``x`` (n, 3) [m] in the bowl: inside its outer surface, below its rim."""
+    x = np.asarray(x, float) - np.asarray(BOWL_POS)
+    outer = bowl_profile()[:5]  # (ρ, y) from the bottom centre up to the rim
+    rho = np.hypot(x[:, 0], x[:, 2])
+    inside = (x[:, 1] > outer[0, 1]) & (x[:, 1] < outer[-1, 1]) & (rho < np.interp(x[:, 1], outer[:, 1], outer[:, 0]))
+    return float(np.mean(inside))
 
 
 def _quat_tilt_z(theta):
@@ -310,7 +413,10 @@ def _rotation_error(q_target, q):
 
 @functools.partial(jax.jit, static_argnums=0)
 def _pd_run(task, sc, state0):
-    """Forward run with the PD controller tracking :meth:`Pour.target_pose`: (final state, (T, 6) wrenches)."""
+    """Forward run with the PD controller tracking :meth:`Pour.target_pose`.
+
+    Returns (final state, ((T, 6) wrenches, (T, 3) glass COM, (T, 3) glass axis after each step)).
+    """
     c = task.config
     m = sc.bodies[0].params.body_mass[0]
     g = -sc.bodies[0].params.gravity
@@ -324,7 +430,8 @@ def _pd_run(task, sc, state0):
         tau = c.kp_rot * _rotation_error(_quat_tilt_z(th), links.quat[0]) - c.kd_rot * links.ang_vel[0]
         w = jnp.concatenate([f, tau])
         st = scene.step(sc, st, scene.SceneAction(wrench=(w[None],)))
-        return st, w
+        after = articulated.link_states(sc.bodies[0], st.bodies[0])
+        return st, (w, after.com[0], after.rot[0][:, 1])
 
     return jax.lax.scan(body, state0, times)
 
@@ -353,4 +460,5 @@ def _hover(task, sc, state0):
     return w
 
 
-__all__ = ["Pour", "PourConfig", "glass_profile", "bowl_profile", "sample_liquid", "glass_inner_radius"]
+__all__ = ["Pour", "PourConfig", "glass_profile", "bowl_profile", "sample_liquid", "glass_inner_radius",
+           "fraction_in_bowl"]
