@@ -65,12 +65,13 @@ Deviations from the reference code, and why:
   not used; Chamfer as a mean (see above).
 * The target is made here by a pose-tracking controller (the reference ships
   an opaque array whose generation is not in the repository).
-* Pose tracking at the small scale (above).  Why: from the hover start the
-  reference's loss (Chamfer + height + velocity) leads the optimiser to carry
-  the full glass over the bowl, barely tilted (the Chamfer falls because the
-  liquid moves towards the target, the height term is met), and nothing is
-  poured: a local minimum.  The Chamfer's gradient does not say "tilt the
-  glass earlier"; the tracking term does.  Its weights keep the Chamfer part
+* Pose tracking at the small and tiny scales (above).  Why: from the hover
+  start the reference's loss (Chamfer + height + velocity) leads the optimiser
+  to carry the full glass over the bowl, barely tilted (the Chamfer falls
+  because the liquid moves towards the target, the height term is met), and
+  nothing is poured: a local minimum.  The waypoints give the descent the
+  target run's tilt ahead of the loss window, when the liquid still has time to
+  fall into the bowl.  Its weights keep the Chamfer part
   of the descent (w_track equals the height weight; the axis term is at most
   4 w_axis per frame).  The initial actions and the optimiser stay the
   reference's kind (hover, Adam).
@@ -101,8 +102,8 @@ import optax
 
 from softmac_jax import articulated, contact, mpm, scene, sdf
 from softmac_jax import articulated_build as ab
-from softmac_jax.tasks import assets, losses
 from softmac_jax.scan import checkpointed_scan
+from softmac_jax.tasks import assets, losses
 from softmac_jax.tasks.base import Task, TaskConfig, body_links, hold
 
 GLASS_POS = (0.70, 0.3149, 0.50)
