@@ -34,8 +34,12 @@ def tiny():
 
 
 @pytest.fixture(scope="module")
-def tiny_target(tiny, tmp_path_factory):
-    return tiny.target(tmp_path_factory.mktemp("franka_cache"))
+def tiny_target(tiny):
+    """A made-up target for the tiny gradient tests: the initial liquid moved 1 cm down and 5 mm
+    along z, the bottle's start in the hand.  (The forward-run target, ``tiny.target``, would
+    compile one more program, the 8-step forward run, for nothing these tests check.)"""
+    x = tiny.state0.mpm.x + jnp.asarray([0.0, -0.01, 0.005], tiny.dtype)
+    return {"x": x, "rel0": pf.bottle_in_hand(tiny.scene, tiny.state0)}
 
 
 @pytest.fixture(scope="module")

@@ -49,7 +49,9 @@ Actions: the servo targets of the 7 arm joints [rad], piecewise constant over
 segments (``scene.hold_actions``), ``params`` (S, 7); the two finger targets
 are fixed (closed by ``squeeze`` past contact).  Initial actions: the grasp
 pose held, with the servo offsets that hold the arm and the bottle's weight
-against gravity (:meth:`PourFranka.hold_targets`).
+against gravity (:meth:`PourFranka.hold_targets`), or, with ``init_tilt`` ≠ 0
+(small scale), the hand-made trajectory with the wrist turned by ``init_tilt``
+instead of ``tilt``, sampled at the segments' mid-times.
 
 Loss, summed over the frames of the last part of the episode:
 ``Chamfer(liquid, target) + w_hold |p_b − p_b0|²`` with ``p_b`` the bottle's
@@ -78,9 +80,12 @@ Deviations (none of this is in the reference code, which lacks the task):
   the load is carried by normal contact.
 * The shoulder, neck height and ring sizes are chosen here (§5.7 gives only the
   radii and the height range), and so are the masses and the tank.
-* Time step 1e-3 s at the small and paper scales: the pads' penalty needs
-  k = 2e6 N/m to carry the tilt, and at 2e-3 s that stiffness diverges (the
-  explicit bound m (2/dt)²).
+* Time step 1e-3 s at all scales, pad penalty k = 1e6 N/m: at 2e-3 s a
+  stiffness that carries the tilt diverges (the explicit bound m (2/dt)²), and
+  at 1e-3 s k = 2e6 N/m holds the bottle but makes the forward map chaotic
+  (the bottle rocks and spins in the hand; nearby action sequences part
+  exponentially, and so does the gradient); k = 5e5 N/m lets the bottle slip
+  out after the tilt.
 * The tank stands under the bottle's start (its rim below the bottle's
   bottom): moving the bottle along the fingers' closing axis loads the two
   finger servos (together 2 × 350 N/m) with its inertia.
@@ -209,6 +214,7 @@ class PourFrankaConfig(TaskConfig):
       lift, move:     the trajectory's rise [m] and travel along the hand's y axis [m].
       tilt:           the trajectory's wrist turn (joint 7) [rad].
       w_hold:         weight of the hold term [1/m²].
+      init_tilt:      wrist turn [rad] of the initial actions (0: the grasp pose held).
       clip_norm:      global-norm clipping of the gradient before SGD.
     """
 
@@ -217,7 +223,7 @@ class PourFrankaConfig(TaskConfig):
     dt: float = 1e-3
     fill_top: float = -0.02
     squeeze: float = 0.025
-    pair_stiffness: float = 2e6
+    pair_stiffness: float = 1e6
     pair_damping: float = 100.0
     pair_friction: float = 1.0
     slip_velocity: float = 0.05
@@ -229,6 +235,7 @@ class PourFrankaConfig(TaskConfig):
     move: float = 0.0
     tilt: float = 2.5
     w_hold: float = 10.0
+    init_tilt: float = 0.0
     band_capacity: float = 0.25
 
 
@@ -240,9 +247,10 @@ class PourFranka(Task):
     configs = {
         "paper": PourFrankaConfig(n_steps=1500, steps_per_segment=30, loss_start=1200, loss_stride=20,
                                   checkpoint=50, lr=0.2, clip_norm=1.0, iters=40, dtype="float64"),
-        "small": PourFrankaConfig(dx=1 / 48, n_particles=1000, n_steps=1500, steps_per_segment=75,
-                                  loss_start=1300, loss_stride=20, checkpoint=75, lr=0.2, clip_norm=1.0,
-                                  pose_times=(0.05, 0.25, 0.65), band_capacity=0.0, iters=20, dtype="float64"),
+        "small": PourFrankaConfig(dx=1 / 48, n_particles=600, n_steps=1200, steps_per_segment=100,
+                                  loss_start=1000, loss_stride=20, checkpoint=100, lr=0.03, clip_norm=1.0,
+                                  pose_times=(0.03, 0.15, 0.4), init_tilt=1.5, band_capacity=0.0, iters=7,
+                                  dtype="float64"),
         "tiny": PourFrankaConfig(dx=1 / 16, n_particles=64, n_steps=8, steps_per_segment=2, loss_start=4,
                                  loss_stride=2, checkpoint="none", lr=0.2, clip_norm=1.0, points_per_geom=60,
                                  pose_times=(0.001, 0.004, 0.008), lift=0.01, tilt=0.2, band_capacity=0.0,
@@ -337,18 +345,25 @@ class PourFranka(Task):
         fq = jnp.asarray(np.full(2, self.finger_contact()), self.dtype)
         return np.asarray(_hold_targets(sc.bodies[0], mass, fq, jnp.asarray(q_arm, self.dtype)))
 
-    def reference_q(self, t):
-        """(…, 7) hand-made arm joint trajectory at times t [s] (module docstring)."""
+    def reference_q(self, t, tilt=None):
+        """(…, 7) hand-made arm joint trajectory at times t [s] (module docstring), with the
+        wrist turn ``tilt`` [rad] (default ``config.tilt``)."""
         t0, t1, t2 = self.config.pose_times
-        qg, qo, qp = (np.asarray(k) for k in self.keyframes())
+        c = self.config
+        qg, qo, qp = (np.asarray(k) for k in _keyframes(self.dtype.name, c.lift, c.move,
+                                                         c.tilt if tilt is None else float(tilt)))
         t = np.asarray(t, float)[..., None]
         s1 = _smooth((t - t0) / (t1 - t0))
         s2 = _smooth((t - t1) / (t2 - t1))
         return qg + s1 * (qo - qg) + s2 * (qp - qo)
 
     def init_params(self):
-        u0 = self.hold_targets(self.keyframes()[0])
-        return self.cast(np.tile(u0, (self.n_segments, 1)))
+        c = self.config
+        if c.init_tilt == 0.0:
+            return self.cast(np.tile(self.hold_targets(self.keyframes()[0]), (self.n_segments, 1)))
+        n = int(c.steps_per_segment)
+        t_mid = (np.arange(self.n_segments) * n + 0.5 * (n + 1)) * c.dt
+        return self.cast(self.hold_targets(self.reference_q(t_mid, c.init_tilt)))
 
     def params_like(self):
         return self.cast(np.zeros((self.n_segments, N_ARM)))
