@@ -231,12 +231,12 @@ def test_pour_fraction_in_bowl():
     assert pour.fraction_in_bowl(np.concatenate([inside, outside[:2]])) == pytest.approx(4 / 6)
 
 
+@pytest.mark.parametrize("tiny", ["pour"], indirect=True)  # the module's pour fixture (not built again)
 def test_pour_target_holds_the_glass_trajectory(tiny):
     """The target stores the controller run's glass COM and unit axis after every step; tracking
     covers the waypoints and every loss frame."""
     task, target, _ = tiny
-    if task.name != "pour":
-        pytest.skip("pour only")
+    assert task.name == "pour"
     t = task.n_steps
     assert target["com"].shape == (t, 3) and target["axis"].shape == (t, 3)
     np.testing.assert_allclose(np.linalg.norm(np.asarray(target["axis"]), axis=-1), 1.0, atol=1e-12)
