@@ -9,7 +9,9 @@ cores, so that the MPM particle sharding is tested
 (tests/test_mpm_shard.py) whatever the core count.
 """
 
+import gc
 import os
+
 import pytest
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
@@ -20,8 +22,7 @@ jax.config.update("jax_enable_x64", True)
 
 #: An opt-in persistent XLA compilation cache: set this variable to a folder and the run's
 #: processes (the pytest-xdist workers inherit it) share compiled programs through it. Off by
-#: default: in full-suite runs jax's cache write aborted an xdist worker twice (a fatal C++
-#: abort while serialising a large executable, not a Python exception), on different tests.
+#: default (each run starts cold, as CI does).
 CACHE_VAR = "SOFTMAC_TEST_XLA_CACHE"
 
 
@@ -33,6 +34,33 @@ def pytest_configure(config):
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)  # small programs: not worth a file
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+@pytest.hookimpl(trylast=True)  # after pytest's own teardown (module-scoped fixtures are gone by then)
+def pytest_runtest_teardown(item, nextitem):
+    """After the last test of each file: drop JAX's compiled programs.
+
+    Every XLA:CPU executable holds about 30 memory mappings for as long as a jit cache keeps
+    it, and one pytest-xdist worker compiles well over a thousand programs in this suite; past
+    the kernel's ``vm.max_map_count`` (65,530 by default) the next compilation aborts the
+    process (seen three times in full-suite runs, on different tests).  Programs are not
+    shared between files anyway, except by chance on the same worker.
+    """
+    if nextitem is None or nextitem.path != item.path or _n_mappings() > _MAX_MAPPINGS:
+        jax.clear_caches()
+        gc.collect()
+
+
+#: Drop the compiled programs within a file too once the process holds this many mappings.
+_MAX_MAPPINGS = 40_000
+
+
+def _n_mappings() -> int:
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:  # not Linux
+        return 0
 
 
 # The project's XLA:CPU settings (the YNN reduce flag on jaxlib 0.10.x; the device
