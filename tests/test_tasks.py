@@ -241,12 +241,8 @@ def test_pour_target_holds_the_glass_trajectory(tiny):
     assert target["com"].shape == (t, 3) and target["axis"].shape == (t, 3)
     np.testing.assert_allclose(np.linalg.norm(np.asarray(target["axis"]), axis=-1), 1.0, atol=1e-12)
     # the tiny target trajectory barely starts within 8 steps of 2 ms: the glass is still near its start
-    assert np.max(np.abs(np.asarray(target["com"]) - np.asarray(pour_glass_pos()))) < 5e-3
-    assert task.track_frames == tuple(sorted(set(task.config.track_frames) | set(task.loss_frames)))
-    assert set(task.loss_frames) <= set(task.track_frames)
-
-
-def pour_glass_pos():
     from softmac_jax.tasks import pour
 
-    return pour.GLASS_POS
+    assert np.max(np.abs(np.asarray(target["com"]) - np.asarray(pour.GLASS_POS))) < 5e-3
+    assert task.track_frames == tuple(sorted(set(task.config.track_frames) | set(task.loss_frames)))
+    assert set(task.loss_frames) <= set(task.track_frames)

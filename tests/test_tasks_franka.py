@@ -17,17 +17,6 @@ from softmac_jax.tasks import pour_franka as pf
 FAST = dict(compiler_options={"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True})
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _no_persistent_cache_writes():
-    """This module's -O0 programs are not written to the suite's persistent compilation cache:
-    serialising the tiny gradient's executable aborted the process (a fatal C++ error inside
-    jax's cache write, not a Python exception) in a full-suite run.  Nothing else shares them."""
-    old = jax.config.jax_persistent_cache_min_compile_time_secs
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)
-    yield
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", old)
-
-
 @pytest.fixture(scope="module")
 def tiny():
     return pf.PourFranka("tiny")
