@@ -25,10 +25,17 @@ def tiny():
 @pytest.fixture(scope="module")
 def tiny_target(tiny):
     """A made-up target for the tiny gradient tests: the initial liquid moved 1 cm down and 5 mm
-    along z, the bottle's start in the hand.  (The forward-run target, ``tiny.target``, would
-    compile one more program, the 8-step forward run, for nothing these tests check.)"""
+    along z, the bottle's start in the hand, and for the pose tracking the bottle's initial COM
+    moved 5 mm up and its axis tipped by about 3° towards +x at every step.  (The forward-run
+    target, ``tiny.target``, would compile one more program, the 8-step forward run, for nothing
+    these tests check.)"""
     x = tiny.state0.mpm.x + jnp.asarray([0.0, -0.01, 0.005], tiny.dtype)
-    return {"x": x, "rel0": pf.bottle_in_hand(tiny.scene, tiny.state0)}
+    bl = articulated.link_states(tiny.scene.bodies[1], tiny.state0.bodies[1])
+    axis = bl.rot[0][:, 1] + jnp.asarray([0.05, 0.0, 0.0], tiny.dtype)
+    t = tiny.n_steps
+    return {"x": x, "rel0": pf.bottle_in_hand(tiny.scene, tiny.state0),
+            "com": jnp.tile(bl.com[0] + jnp.asarray([0.0, 0.005, 0.0], tiny.dtype), (t, 1)),
+            "axis": jnp.tile(axis / jnp.linalg.norm(axis), (t, 1))}
 
 
 @pytest.fixture(scope="module")
@@ -113,3 +120,24 @@ def test_tiny_iterations_lower_the_loss(tiny, tiny_target, tiny_vg):
         losses.append(float(loss))
         p, opt = tiny.update(p, opt, g)
     assert losses[-1] < losses[0], losses
+
+
+def test_wrist_only_parameters_and_tank_fraction(tiny):
+    """With ``free_joints=(6,)`` (the small scale's choice) the parameters are the wrist's targets
+    alone and the other six joints keep the initial targets; ``fraction_in_tank`` counts the
+    points inside the tank's inner radius between its floor and its rim."""
+    import copy
+
+    task = copy.copy(tiny)
+    task.config = dataclasses.replace(tiny.config, free_joints=(6,))
+    full0 = task.initial_targets()
+    p = task.init_params()
+    assert p.shape == (task.n_segments, 1)
+    np.testing.assert_array_equal(np.asarray(task.full_targets(p)), full0)
+    moved = np.asarray(task.full_targets(p + 0.3))
+    np.testing.assert_allclose(moved[:, 6], full0[:, 6] + 0.3, atol=1e-15)
+    np.testing.assert_array_equal(moved[:, :6], full0[:, :6])
+    c = tiny.tank_center()
+    pts = np.array([c + [0.0, 0.05, 0.0], c + [pf.TANK_RADIUS - 0.005, 0.1, 0.0],  # inside
+                    c + [pf.TANK_RADIUS + 0.005, 0.05, 0.0], c + [0.0, pf.TANK_HEIGHT + 0.01, 0.0]])  # beside, above
+    assert tiny.fraction_in_tank(pts) == 0.5

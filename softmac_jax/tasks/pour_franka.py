@@ -46,8 +46,11 @@ Scene (world y-up, metres):
   speed 2.47 m/s as in ``pour``), mass 0.08 kg.  Slip walls, gravity −9.81.
 
 Actions: the servo targets of the 7 arm joints [rad], piecewise constant over
-segments (``scene.hold_actions``), ``params`` (S, 7); the two finger targets
-are fixed (closed by ``squeeze`` past contact).  Initial actions: the grasp
+segments (``scene.hold_actions``); the two finger targets are fixed (closed by
+``squeeze`` past contact).  ``params`` (S, len(free_joints)): the targets of
+the optimised joints (``free_joints``: all seven at the paper and tiny scales,
+the wrist, joint 7, alone at the small scale); the other joints keep their
+initial targets (:meth:`PourFranka.full_targets`).  Initial actions: the grasp
 pose held, with the servo offsets that hold the arm and the bottle's weight
 against gravity (:meth:`PourFranka.hold_targets`), or, with ``init_tilt`` ≠ 0
 (small scale), the hand-made trajectory with the wrist turned by ``init_tilt``
@@ -57,6 +60,10 @@ Loss, summed over the frames of the last part of the episode:
 ``Chamfer(liquid, target) + w_hold |p_b − p_b0|²`` with ``p_b`` the bottle's
 origin in the hand frame (``p_b0`` at the start): the second term keeps the
 bottle in the hand (its weight ``w_hold`` per scale in :class:`PourFrankaConfig`).
+Pose tracking (small and tiny scales; off at the paper scale): after each of
+``track_frames``, :meth:`PourFranka.track_loss` adds ``w_track |c − c*_k|² +
+w_axis |a − a*_k|²``, c the bottle's COM, a its axis (local +y in the world),
+c*_k, a*_k the target run's after the same step k (stored in the target).
 Optimiser: SGD (``optax.sgd``, the paper's choice for this task) after
 global-norm gradient clipping (``optax.clip_by_global_norm``).
 
@@ -89,6 +96,16 @@ Deviations (none of this is in the reference code, which lacks the task):
 * The tank stands under the bottle's start (its rim below the bottle's
   bottom): moving the bottle along the fingers' closing axis loads the two
   finger servos (together 2 × 350 N/m) with its inertia.
+* Small scale: the wrist alone is optimised, and the loss has the pose-tracking
+  term (as ``pour``'s small scale, here on the bottle).  Why: at this scale the
+  Chamfer loss is rough in the actions (structure at the 1e-4…1e-2 rad scale),
+  and its gradient is largest on the hold and lift segments of the shoulder
+  and elbow joints, where a step along it breaks the hold; the wrist's is the
+  smallest.  The bottle's axis at the segment ends, a smooth function of the
+  wrist's targets, gives the descent the target run's turn.  Its weights make
+  the tracking part of the gradient the larger; the SGD rate is 1 / (2 w_axis)
+  (one step to the tracking term's minimum near it) and the clip norm only
+  bounds a step to 2 rad.
 * Precision: float64 (as ``pour``; the liquid's gradients).
 """
 
@@ -104,6 +121,7 @@ import optax
 
 from softmac_jax import articulated, contact, mjcf, mpm, rigid_contact, scene, sdf
 from softmac_jax import articulated_build as ab
+from softmac_jax.scan import checkpointed_scan
 from softmac_jax.tasks import assets, losses
 from softmac_jax.tasks.base import Task, TaskConfig, hold
 
@@ -216,6 +234,10 @@ class PourFrankaConfig(TaskConfig):
       w_hold:         weight of the hold term [1/m²].
       init_tilt:      wrist turn [rad] of the initial actions (0: the grasp pose held).
       clip_norm:      global-norm clipping of the gradient before SGD.
+      free_joints:    the arm joints (0-based) whose servo targets are optimised; the
+                      others keep their initial targets (all seven by default).
+      track_frames:   coupled-step counts after which the pose-tracking term is taken.
+      w_track, w_axis: weights of the pose-tracking term [1/m², 1]; 0 turns it off.
     """
 
     dx: float = 1 / 64
@@ -237,24 +259,30 @@ class PourFrankaConfig(TaskConfig):
     w_hold: float = 10.0
     init_tilt: float = 0.0
     band_capacity: float = 0.25
+    free_joints: tuple = (0, 1, 2, 3, 4, 5, 6)
+    track_frames: tuple = ()
+    w_track: float = 0.0
+    w_axis: float = 0.0
 
 
 class PourFranka(Task):
     """A Panda holding a free bottle by contact pours liquid into a tank (joint servo targets, SGD)."""
 
     name = "pour_franka"
+    target_version = 2  # the target holds the target run's bottle pose per step
     summary = "Panda arm holding a free bottle by contact pours liquid into a tank (rigid -> MPM)"
     configs = {
         "paper": PourFrankaConfig(n_steps=1500, steps_per_segment=30, loss_start=1200, loss_stride=20,
                                   checkpoint=50, lr=0.2, clip_norm=1.0, iters=40, dtype="float64"),
         "small": PourFrankaConfig(dx=1 / 48, n_particles=600, n_steps=1200, steps_per_segment=100,
-                                  loss_start=1000, loss_stride=20, checkpoint=100, lr=0.03, clip_norm=1.0,
+                                  loss_start=1000, loss_stride=20, checkpoint=100, lr=0.01, clip_norm=200.0,
                                   pose_times=(0.03, 0.15, 0.4), init_tilt=1.5, band_capacity=0.0, iters=7,
-                                  dtype="float64"),
+                                  dtype="float64", free_joints=(6,), track_frames=tuple(range(100, 1201, 100)),
+                                  w_track=50.0, w_axis=50.0),
         "tiny": PourFrankaConfig(dx=1 / 16, n_particles=64, n_steps=8, steps_per_segment=2, loss_start=4,
                                  loss_stride=2, checkpoint="none", lr=0.2, clip_norm=1.0, points_per_geom=60,
                                  pose_times=(0.001, 0.004, 0.008), lift=0.01, tilt=0.2, band_capacity=0.0,
-                                 iters=3, dtype="float64"),
+                                 iters=3, dtype="float64", track_frames=(4,), w_track=20.0, w_axis=0.2),
     }
 
     # -- scene ---------------------------------------------------------------------
@@ -357,20 +385,37 @@ class PourFranka(Task):
         s2 = _smooth((t - t1) / (t2 - t1))
         return qg + s1 * (qo - qg) + s2 * (qp - qo)
 
-    def init_params(self):
+    def initial_targets(self) -> np.ndarray:
+        """(S, 7) arm servo targets of the initial actions (module docstring), all joints."""
         c = self.config
         if c.init_tilt == 0.0:
-            return self.cast(np.tile(self.hold_targets(self.keyframes()[0]), (self.n_segments, 1)))
+            return np.tile(self.hold_targets(self.keyframes()[0]), (self.n_segments, 1))
         n = int(c.steps_per_segment)
         t_mid = (np.arange(self.n_segments) * n + 0.5 * (n + 1)) * c.dt
-        return self.cast(self.hold_targets(self.reference_q(t_mid, c.init_tilt)))
+        return self.hold_targets(self.reference_q(t_mid, c.init_tilt))
+
+    def init_params(self):
+        return self.cast(self.initial_targets()[:, list(self.config.free_joints)])
 
     def params_like(self):
-        return self.cast(np.zeros((self.n_segments, N_ARM)))
+        return self.cast(np.zeros((self.n_segments, len(self.config.free_joints))))
+
+    def full_targets(self, params) -> jax.Array:
+        """(S, 7) arm servo targets of ``params`` (S, len(free_joints)): the free joints'
+        columns from ``params``, the others the initial targets."""
+        free = list(self.config.free_joints)
+        if len(free) == N_ARM and free == list(range(N_ARM)):
+            return params
+        base = jnp.asarray(self._base, params.dtype)
+        return base.at[:, jnp.asarray(free)].set(params)
+
+    def __init__(self, scale: str = "small", *, seed: int = 0, dtype=None):
+        super().__init__(scale, seed=seed, dtype=dtype)
+        self._base = self.initial_targets()
 
     def actions(self, sc, params):
         n = self.config.steps_per_segment
-        arm = hold(params, n)
+        arm = hold(self.full_targets(params), n)
         fingers = jnp.broadcast_to(jnp.asarray(self.finger_targets(), arm.dtype), (arm.shape[0], 2))
         return scene.SceneAction(bodies=(jnp.concatenate([arm, fingers], -1), None))
 
@@ -382,11 +427,57 @@ class PourFranka(Task):
     # -- loss -------------------------------------------------------------------------
 
     def observe(self, sc, state):
-        return {"x": state.mpm.x, "rel": bottle_in_hand(sc, state)}
+        bl = articulated.link_states(sc.bodies[1], state.bodies[1])
+        return {"x": state.mpm.x, "rel": bottle_in_hand(sc, state), "com": bl.com[0], "axis": bl.rot[0][:, 1]}
 
     def frame_loss(self, obs, target):
         d = obs["rel"] - target["rel0"]
         return losses.chamfer(obs["x"], target["x"]) + self.config.w_hold * jnp.sum(d * d)
+
+    def track_loss(self, obs, target, k):
+        """Pose-tracking term after coupled step k + 1: ``w_track |c − c*_k|² + w_axis |a − a*_k|²``.
+
+        c: the bottle's COM [m], a: its axis (local +y in the world); c*_k, a*_k:
+        the target run's after the same step (``target["com"]``, ``target["axis"]``, (T, 3)).
+        """
+        c = self.config
+        d = obs["com"] - target["com"][k]
+        e = obs["axis"] - target["axis"][k]
+        return c.w_track * jnp.sum(d * d) + c.w_axis * jnp.sum(e * e)
+
+    @property
+    def tracking(self) -> bool:
+        c = self.config
+        return bool(c.track_frames) and (c.w_track > 0 or c.w_axis > 0)
+
+    def loss(self, params, target, sc=None, state0=None):
+        """Σ frame_loss over ``loss_frames`` + Σ track_loss over ``config.track_frames`` (one scan)."""
+        if not self.tracking:
+            return super().loss(params, target, sc, state0)
+        sc = self.scene if sc is None else sc
+        state0 = self.state0 if state0 is None else state0
+        actions = self.actions(sc, params)
+        w_frame = np.zeros(self.n_steps)
+        w_frame[np.asarray(self.loss_frames, int) - 1] = 1.0
+        w_trk = np.zeros(self.n_steps)
+        w_trk[np.asarray(self.config.track_frames, int) - 1] = 1.0
+        remat = self.config.checkpoint != "none" and sc.substeps > 1
+        zero = jnp.zeros((), self.dtype)
+
+        def body(carry, xs):
+            st, acc = carry
+            a, wf, wt, k = xs
+            st = scene.step(sc, st, a, remat_substeps=remat)
+
+            def term(s):  # both terms in one branch
+                obs = self.observe(sc, s)
+                return (wf * self.frame_loss(obs, target) + wt * self.track_loss(obs, target, k)).astype(zero.dtype)
+
+            return (st, acc + jax.lax.cond(wf + wt > 0, term, lambda s: zero, st)), None
+
+        xs = (actions, jnp.asarray(w_frame, self.dtype), jnp.asarray(w_trk, self.dtype), jnp.arange(self.n_steps))
+        (_, total), _ = checkpointed_scan(body, (state0, zero), xs, self.n_steps, self.config.checkpoint)
+        return total
 
     # -- target -----------------------------------------------------------------------
 
@@ -398,6 +489,59 @@ class PourFranka(Task):
 
     def target_from_state(self, sc, state):
         return {"x": state.mpm.x, "rel0": bottle_in_hand(sc, self.state0)}
+
+    def make_target(self) -> dict:
+        """The target run's final liquid ``x`` (n, 3), the bottle's start in the hand ``rel0``
+        (3,) and the bottle's COM ``com`` (T, 3) and axis ``axis`` (T, 3) after every step."""
+        final, (com, axis) = _pose_run(self, self.scene, self.state0, self.target_actions(self.scene))
+        out = {k: np.asarray(v) for k, v in self.target_from_state(self.scene, final).items()}
+        return {**out, "com": np.asarray(com), "axis": np.asarray(axis)}
+
+    def fraction_in_tank(self, x) -> float:
+        """Fraction of the points ``x`` (n, 3) [m] inside the tank: within its inner radius,
+        above its floor and below its rim."""
+        c = self.tank_center()
+        x = np.asarray(x, float)
+        r = np.hypot(x[..., 0] - c[0], x[..., 2] - c[2])
+        inside = (r < TANK_RADIUS) & (x[..., 1] > c[1]) & (x[..., 1] < c[1] + TANK_HEIGHT)
+        return float(np.mean(inside))
+
+    def loss_terms(self, params, target) -> dict:
+        """The loss's parts for ``params`` (forward run, host floats): ``chamfer`` and ``hold``
+        summed over the loss frames, ``track`` over ``config.track_frames`` (0 without tracking)."""
+        out = _loss_terms(self, self.scene, self.state0, params, target)
+        return {k: float(v) for k, v in out.items()}
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _pose_run(task, sc, state0, actions):
+    def obs(s):
+        bl = articulated.link_states(sc.bodies[1], s.bodies[1])
+        return bl.com[0], bl.rot[0][:, 1]
+
+    return scene.rollout(sc, state0, actions, observe=obs)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _loss_terms(task, sc, state0, params, target):
+    frames = np.zeros(task.n_steps, bool)
+    frames[np.asarray(task.loss_frames, int) - 1] = True
+    tracks = np.zeros(task.n_steps, bool)
+    if task.tracking:
+        tracks[np.asarray(task.config.track_frames, int) - 1] = True
+
+    def obs(s):
+        return task.observe(sc, s)
+
+    _, o = scene.rollout(sc, state0, task.actions(sc, params), observe=obs)
+    idx = np.nonzero(frames)[0]
+    ch = sum(losses.chamfer(o["x"][i], target["x"]) for i in idx)
+    d = o["rel"][idx] - target["rel0"]
+    hold_term = task.config.w_hold * jnp.sum(d * d)
+    tr = jnp.zeros((), task.dtype)
+    for i in np.nonzero(tracks)[0]:
+        tr = tr + task.track_loss(jax.tree.map(lambda a: a[i], o), target, int(i))
+    return {"chamfer": ch, "hold": hold_term, "track": tr}
 
 
 def _smooth(u):
