@@ -20,6 +20,9 @@ the substeps as ``cloth.step``'s f_ext, then ``cloth_collider.after_cloth_step``
   of which the same number (1k or 10k) lie near the cloth.
 
 Run from the repo root:  python benchmarks/cloth_contact.py [--quick] [--only towel,mobius,cost]
+    [--speed 0.5 --stiffness 3e4 --d-hat 0.01 --drop 0.1]
+  or the towel sweep (no GIFs; appends to cloth_contact_sweep.json):
+    python benchmarks/cloth_contact.py --sweep --speeds 0.5,1,2,4 --stiffnesses 3e4 --d-hats 0.01 [--variants ...]
 Writes benchmarks/results/cloth_contact_{towel,mobius,cost}.json, cloth_contact_crossed.png and
 cloth_contact_<variant>.gif (not with --quick).
 """
@@ -85,8 +88,10 @@ def coupled_frame(model, cm, col, cfg):
 
 
 def above_surface(px, cx, faces, eps=1e-3):
-    """Particles above the cloth seen as a height field over x-z (the highest layer
-    whose projection contains the particle): the wrong side of a towel pressed down."""
+    """(above, outside): particles above the cloth seen as a height field over x-z (the
+    highest layer whose projection contains the particle), by more than ``eps``: the wrong
+    side of a towel pressed down; and particles outside the cloth's x-z footprint (no
+    face's projection contains them: squeezed out past the rim, neither side)."""
     t = cx[faces]  # (F, 3, 3)
     a, b, c = t[:, 0][None], t[:, 1][None], t[:, 2][None]
     p = px[:, None, :]
@@ -98,10 +103,28 @@ def above_surface(px, cx, faces, eps=1e-3):
     inside = (u >= 0) & (v >= 0) & (u + v <= 1)
     y = a[..., 1] + u * e0[..., 1] + v * e1[..., 1]
     ytop = np.max(np.where(inside, y, -np.inf), 1)
-    return int(np.sum(px[:, 1] > ytop + eps))
+    under = np.any(inside, 1)
+    return int(np.sum(under & (px[:, 1] > ytop + eps))), int(np.sum(~under))
 
 
-def run_towel(kind, traced, n_frames, gif_every, out_gif=None):
+_ALONE = {}
+
+
+def block_alone_top(n_frames):
+    """99th-percentile height [m] of the plasticine block after n_frames cloth steps with no
+    towel (its own settling under gravity): the reference for the towel's squash."""
+    if n_frames not in _ALONE:
+        model, x = plasticine_block(BLOCK_LO, BLOCK_HI)
+        s = mpm.init_state(model, jnp.asarray(x, jnp.float32))
+        run = jax.jit(lambda s: jax.lax.scan(lambda s, _: (mpm.step(model, s), None), s, None,
+                                             length=n_frames * K)[0])
+        _ALONE[n_frames] = float(np.percentile(np.asarray(run(s).x)[:, 1], 99))
+    return _ALONE[n_frames]
+
+
+def run_towel(kind, traced, n_frames, gif_every, out_gif=None, speed=DRAG_SPEED, stiffness=STIFFNESS,
+              d_hat=D_HAT):
+    """One towel run: corners dragged down at ``speed`` [m/s] for ``n_frames`` cloth steps."""
     model, x = plasticine_block(BLOCK_LO, BLOCK_HI)
     m = mesh.grid(TOWEL_N, TOWEL_N, size=(TOWEL_SIZE, TOWEL_SIZE), plane="xz")
     off = 0.5 - TOWEL_SIZE / 2
@@ -109,35 +132,40 @@ def run_towel(kind, traced, n_frames, gif_every, out_gif=None):
     corners = (0, TOWEL_N - 1, TOWEL_N * (TOWEL_N - 1), TOWEL_N * TOWEL_N - 1)
     cm = cloth.make_model(m, k_stretch=80.0, k_bend=2e-3, density=0.3, damping=2.0, dt=K * DT, attach=corners)
     tm = tracing.build(m, len(x), search_radius=SEARCH_RADIUS)
-    col = cloth_collider.create(tm, model, friction=0.5, d_hat=D_HAT, softness=200.0, traced=traced)
-    cfg = contact.ContactConfig.create(kind, band_capacity=0, stiffness=STIFFNESS)
+    col = cloth_collider.create(tm, model, friction=0.5, d_hat=d_hat, softness=200.0, traced=traced)
+    cfg = contact.ContactConfig.create(kind, band_capacity=0, stiffness=stiffness)
     s = mpm.init_state(model, jnp.asarray(x, jnp.float32))
     cst = cloth.init_state(cm)
     cs = cloth_collider.init_state(col, cst.x, cst.v, s.x, s.v)
     frame = coupled_frame(model, cm, col, cfg)
     x0 = np.asarray(cst.x)[list(corners)]
     top0 = float(np.percentile(np.asarray(s.x)[:, 1], 99))
-    crossed, above, frames = [], [], []
+    crossed, above, outside, frames = [], [], [], []
     t0 = time.perf_counter()
     for i in range(n_frames):
-        action = jnp.asarray(x0 - np.array([0.0, DRAG_SPEED * (i + 1) * K * DT, 0.0]), jnp.float32)
+        action = jnp.asarray(x0 - np.array([0.0, speed * (i + 1) * K * DT, 0.0]), jnp.float32)
         s, cst, cs, cr = frame(s, cst, cs, action)
         px, cx = np.asarray(s.x), np.asarray(cst.x)
         crossed.append(int(cr))
-        above.append(above_surface(px, cx, np.asarray(m.faces)))
+        a, o = above_surface(px, cx, np.asarray(m.faces))
+        above.append(a)
+        outside.append(o)
         if out_gif is not None and i % gif_every == 0:
             frames.append((px, cx))
     wall = time.perf_counter() - t0
     top1 = float(np.percentile(np.asarray(s.x)[:, 1], 99))
+    alone = block_alone_top(n_frames)
     if out_gif is not None and frames:
         cam = render.default_camera(np.array([0.2, 0.05, 0.2]), np.array([0.8, 0.4, 0.8]), direction=(0.9, 0.5, 1.0))
         imgs = [render.render_frame(px, (0.85, 0.45, 0.25), radius=0.006, camera=cam, size=(160, 160),
                                     meshes=[(cx, np.asarray(m.faces), (0.3, 0.5, 0.9))]) for px, cx in frames]
         render.write_gif(np.stack(imgs), out_gif, fps=12)
-    return dict(kind=kind, traced=traced, n_particles=len(x), n_frames=n_frames, max_crossed=max(crossed),
-                max_above=max(above), final_above=above[-1], top_height_start=top0, top_height_end=top1,
-                height_loss=top0 - top1, corner_drop=DRAG_SPEED * n_frames * K * DT,
-                flags=int(cloth_collider.flags(cs)), wall_s=wall, crossed=crossed, above=above)
+    return dict(kind=kind, traced=traced, speed=speed, stiffness=stiffness, d_hat=d_hat, n_particles=len(x),
+                n_frames=n_frames, max_crossed=max(crossed), final_crossed=crossed[-1],
+                max_above=max(above), final_above=above[-1], max_outside=max(outside), top_height_start=top0, top_height_end=top1,
+                height_loss=top0 - top1, top_height_alone=alone, squash=alone - top1, corner_drop=speed * n_frames * K * DT,
+                nonfinite=int(not np.all(np.isfinite(np.asarray(s.x)))), loadavg=os.getloadavg()[0],
+                flags=int(cloth_collider.flags(cs)), wall_s=wall, crossed=crossed, above=above, outside=outside)
 
 
 def run_mobius(kind, n_frames):
@@ -209,36 +237,95 @@ def run_cost(n_total, n_near, kind, reps):
                 overhead_per_substep_ms=1e3 * over, overhead_ratio=over / t_mpm)
 
 
+SWEEP_KEYS = ("kind", "traced", "speed", "stiffness", "d_hat", "n_frames", "corner_drop", "max_crossed",
+              "final_crossed", "max_above", "final_above", "max_outside", "height_loss", "squash", "flags", "nonfinite", "wall_s", "loadavg")
+
+
+def _floats(text):
+    return [float(t) for t in text.split(",") if t]
+
+
+def _frames_for(drop, speed):
+    return max(1, int(round(drop / (speed * K * DT))))
+
+
+def run_sweep(args):
+    """Towel runs over drag speed x penalty stiffness x d_hat (same corner drop), no GIFs.
+
+    Rows are appended to cloth_contact_sweep.json (a row with the same variant and setting
+    is replaced), so a sweep can be run in pieces."""
+    path = RESULTS / "cloth_contact_sweep.json"
+    rows = []
+    if path.exists() and not args.quick:
+        import json
+
+        rows = json.load(open(path)).get("sweep", [])
+    key = lambda r: (r["kind"], r["traced"], r["speed"], r["stiffness"], r["d_hat"], r["n_frames"])  # noqa: E731
+    for speed in _floats(args.speeds):
+        for stiffness in _floats(args.stiffnesses):
+            for d_hat in _floats(args.d_hats):
+                for tag in args.variants.split(","):
+                    kind, tr = tag.split("_")
+                    n = 2 if args.quick else _frames_for(args.drop, speed)
+                    r = run_towel(kind, tr == "traced", n, gif_every=0, speed=speed, stiffness=stiffness, d_hat=d_hat)
+                    r = {k: r[k] for k in SWEEP_KEYS} | dict(crossed=r["crossed"], above=r["above"], outside=r["outside"])
+                    rows = [q for q in rows if key(q) != key(r)] + [r]
+                    print(tag, {k: r[k] for k in SWEEP_KEYS}, flush=True)
+                    if not args.quick:
+                        write_json("cloth_contact_sweep", dict(sweep=rows))
+    print_table([{k: r[k] for k in SWEEP_KEYS} for r in rows],
+                ["kind", "traced", "speed", "stiffness", "d_hat", "n_frames", "max_crossed", "max_above",
+                 "final_above", "height_loss", "squash", "flags"])
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="a few frames, small cost sizes, writes nothing")
     ap.add_argument("--only", default="towel,mobius,cost")
-    ap.add_argument("--frames", type=int, default=100, help="towel cloth steps (2 ms each)")
+    ap.add_argument("--frames", type=int, default=None,
+                    help="towel cloth steps (2 ms each); default: --drop / (--speed x 2 ms)")
+    ap.add_argument("--drop", type=float, default=0.1, help="towel corner drop [m] (sets the frame count)")
+    ap.add_argument("--speed", type=float, default=DRAG_SPEED, help="towel corner drag speed [m/s]")
+    ap.add_argument("--stiffness", type=float, default=STIFFNESS, help="penalty stiffness per unit mass (particle)")
+    ap.add_argument("--d-hat", type=float, default=D_HAT, help="contact band d_hat [m]")
     ap.add_argument("--variants", default="forecast_traced,particle_traced,particle_untraced,forecast_untraced")
+    ap.add_argument("--sweep", action="store_true", help="towel sweep over --speeds x --stiffnesses x --d-hats")
+    ap.add_argument("--speeds", default="0.5,1,2,4")
+    ap.add_argument("--stiffnesses", default=str(STIFFNESS))
+    ap.add_argument("--d-hats", default=str(D_HAT))
     args = ap.parse_args()
+    if args.sweep:
+        run_sweep(args)
+        return
     parts = set(args.only.split(","))
     out = {}
-    n_frames = 3 if args.quick else args.frames
+    n_frames = 3 if args.quick else (args.frames or _frames_for(args.drop, args.speed))
     if "towel" in parts:
         rows = []
         for tag in args.variants.split(","):
             kind, tr = tag.split("_")
             traced = tr == "traced"
             gif = None if args.quick else RESULTS / f"cloth_contact_{tag}.gif"
-            r = run_towel(kind, traced, n_frames, gif_every=5, out_gif=gif)
+            r = run_towel(kind, traced, n_frames, gif_every=max(1, n_frames // 20), out_gif=gif, speed=args.speed,
+                          stiffness=args.stiffness, d_hat=args.d_hat)
             rows.append(r)
-            print(tag, {k: v for k, v in r.items() if k not in ("crossed", "above")}, flush=True)
+            print(tag, {k: v for k, v in r.items() if k not in ("crossed", "above", "outside")}, flush=True)
         out["towel"] = rows
         if not args.quick:
             write_json("cloth_contact_towel", dict(towel=rows))
-        print_table([{k: v for k, v in r.items() if k not in ("crossed", "above")} for r in rows],
-                    ["kind", "traced", "max_crossed", "max_above", "final_above", "height_loss", "flags", "wall_s"])
+        print_table([{k: v for k, v in r.items() if k not in ("crossed", "above", "outside")} for r in rows],
+                    ["kind", "traced", "speed", "stiffness", "max_crossed", "max_above", "final_above",
+                     "height_loss", "squash", "flags", "wall_s"])
         if not args.quick:
             t = np.arange(1, n_frames + 1) * K * DT
-            render.plot_curve(t, [r["above"] for r in rows], RESULTS / "cloth_contact_crossed.png",
-                              xlabel="time [s]", ylabel="particles above the towel",
-                              title="Fig. 2b: towel dragged onto plasticine",
-                              labels=[f"{r['kind']}, {'traced' if r['traced'] else 'unsigned'}" for r in rows])
+            names = [f"{r['kind']}, {'traced' if r['traced'] else 'unsigned'}" for r in rows]
+            render.plot_curve(t, [r["above"] for r in rows] + [r["crossed"] for r in rows if r["traced"]],
+                              RESULTS / "cloth_contact_crossed.png", xlabel="time [s]",
+                              ylabel="particles on the wrong side",
+                              title=f"Fig. 2b: towel dragged at {args.speed:g} m/s, k = {args.stiffness:g}/s^2",
+                              labels=[f"{n}: above the towel" for n in names]
+                              + [f"{n}: z = 1" for n, r in zip(names, rows) if r["traced"]])
     if "mobius" in parts:
         rows = [run_mobius(kind, 3 if args.quick else 100) for kind in ("forecast", "particle")]
         out["mobius"] = rows
