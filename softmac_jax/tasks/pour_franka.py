@@ -103,10 +103,10 @@ Deviations (none of this is in the reference code, which lacks the task):
   and elbow joints, where a step along it breaks the hold; the wrist's is the
   smallest.  The bottle's axis at the segment ends, a smooth function of the
   wrist's targets, gives the descent the target run's turn.  Its weights make
-  the tracking part of the gradient the larger; the SGD rate is 1 / (4 w_axis)
-  (the wrist's servo saturates during the turn, so one segment's target moves
-  the bottle at several tracking frames and a rate of 1 / (2 w_axis) overshoots)
-  and the clip norm only bounds a step to 1 rad.
+  the tracking part of the gradient the larger; the SGD rate is 1 / (2 w_axis)
+  (one step to the tracking term's minimum where one segment's target moves
+  the bottle at one tracking frame) and the clip norm only bounds a step to
+  2 rad.
 * Precision: float64 (as ``pour``; the liquid's gradients).
 """
 
@@ -276,7 +276,7 @@ class PourFranka(Task):
         "paper": PourFrankaConfig(n_steps=1500, steps_per_segment=30, loss_start=1200, loss_stride=20,
                                   checkpoint=50, lr=0.2, clip_norm=1.0, iters=40, dtype="float64"),
         "small": PourFrankaConfig(dx=1 / 48, n_particles=600, n_steps=1200, steps_per_segment=100,
-                                  loss_start=1000, loss_stride=20, checkpoint=100, lr=0.005, clip_norm=200.0,
+                                  loss_start=1000, loss_stride=20, checkpoint=100, lr=0.01, clip_norm=200.0,
                                   pose_times=(0.03, 0.15, 0.4), init_tilt=1.5, band_capacity=0.0, iters=7,
                                   dtype="float64", free_joints=(6,), track_frames=tuple(range(100, 1201, 100)),
                                   w_track=50.0, w_axis=50.0),
