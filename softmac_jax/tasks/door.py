@@ -61,7 +61,9 @@ reference's spacing), uses 1/5 of the particles, an MPM step of 1.5e-3 s and a
 0.6 s episode (40 segments × 10 steps), loss over its last third (steps 270,
 280, …, 400).  Its initial acceleration, (0, 2.2) m/s² ≈ 0.98 m/s² × (0.9 / 0.6)²,
 moves the gripper in 0.6 s as far as 0.98 m/s² does in 0.9 s.  Adam lr
-0.5 m/s², 8 iterations.
+0.5 m/s², 20 iterations: enough for the door to reach 45° and be held there
+over the last part of the loss window (fewer iterations only make it open
+earlier, passing through 45°; docs/tasks.md).
 """
 
 from __future__ import annotations
@@ -126,7 +128,7 @@ class Door(Task):
                             lr=1.0, betas=(0.5, 0.999), iters=10),
         "small": DoorConfig(band_capacity=0.0, crop=True, particle_fraction=0.2, dt=1.5e-3, n_steps=400,
                             steps_per_segment=10, loss_start=270, loss_stride=10, checkpoint=20,
-                            init_accel=(0.0, 2.2), lr=0.5, betas=(0.5, 0.999), iters=8),
+                            init_accel=(0.0, 2.2), lr=0.5, betas=(0.5, 0.999), iters=20),
         "tiny": DoorConfig(band_capacity=0.0, dx=1 / 32, crop=True, particle_fraction=0.02, dt=2e-3, n_steps=8,
                            steps_per_segment=2, loss_start=4, loss_stride=2, checkpoint="none", init_accel=(0.0, 20.0),
                            lr=0.5, betas=(0.5, 0.999), iters=3),
