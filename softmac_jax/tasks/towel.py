@@ -27,13 +27,14 @@ m_p a on each; the reference's per-particle impulse 6e-4 a dt on its
 particle mass 6.1e-5 kg is an acceleration of 9.84 a), piecewise constant
 over segments (paper: one segment per coupled step, 100 × 3 = 300 variables,
 the reference's).  ``params = {"xy": (S, 2), "z": (S,)}``.  Initial actions: a
-constant push a_z = −40 m/s² toward the towel (paper and small; the reference
-starts from a checkpoint of an earlier run it does not ship, its fallback is
-a_z = −8 × 9.84 = −79 m/s²).
+constant push toward the towel, a_z = −40 m/s² (paper) and −60 m/s² (small)
+(the reference starts from a checkpoint of an earlier run it does not ship,
+its fallback is a_z = −8 × 9.84 = −79 m/s²).
 
 Loss: Σ_v |x_v − x*_v|² over the towel's vertices at the final frame only
 (the reference's).  Adam, betas (0.9, 0.999), lr 0.8 m/s² for (a_x, a_y) and
-8 m/s² for a_z (the reference's 0.08 and 0.8 in its units).
+8 m/s² for a_z (the reference's 0.08 and 0.8 in its units); constant (the
+reference's) except at the small scale, see below.
 
 Target (made here, cached): the towel at the end of a forward run of the
 hand-made "push and brake" sequence: a_z = −``target_accel`` for the first
@@ -60,7 +61,16 @@ Deviations from the reference code, and why:
 The small scale crops the grid around the gripper's sweep (dx = 1/64, the
 reference's spacing), samples 400 particles, an MPM substep of 5e-4 s with 4
 substeps per cloth step (2 ms, the reference's) and a 0.1 s episode (50 steps,
-10 segments of 5), target acceleration 100 m/s².  The tiny scale uses a 4 × 4
+10 segments of 5), target acceleration 100 m/s².  Its initial push,
+a_z = −60 m/s², swings the towel part of the way to the target's rotation
+(−40 m/s², the paper scale's, much less; the reference's fallback −79 m/s²
+about as far as the target already, leaving the optimisation little to do
+for the rotation).  Its learning rates are half the reference's, 0.4 m/s²
+(a_x, a_y) and 4 m/s² (a_z), and decay along a cosine to 0.1 of that over
+the 20 updates: the final-frame loss's gradient changes by orders of
+magnitude from one iterate to the next (contact made and lost), and with
+full-size constant steps the loss rises again after its lowest value and
+its course differs from run to run in round-off (docs/tasks_cloth.md).  The tiny scale uses a 4 × 4
 towel, a few dozen particles, the prongs starting 3 mm from the towel with an
 initial speed toward it.
 """
@@ -68,6 +78,7 @@ initial speed toward it.
 from __future__ import annotations
 
 import dataclasses
+from typing import Optional
 
 import jax.numpy as jnp
 import numpy as np
@@ -102,6 +113,9 @@ class TowelConfig(TaskConfig):
       init_speed:    initial velocity of the gripper toward −z [m/s].
       target_accel:  |a_z| of the hand-made push-and-brake target sequence [m/s²].
       lr_z:          Adam learning rate of a_z (``lr``: of a_x, a_y).
+      lr_decay:      None: constant learning rates (the reference's); a number α: both decay
+                     along a cosine from their value to α × it over ``iters`` updates (the
+                     config's; held at α × after).
       k_stretch, k_bend, cloth_density, cloth_gravity: the towel's.
       friction, d_hat, softness, search_radius: the cloth contact's.
       cloth_tol, cloth_newton, cloth_cg, adjoint_rtol: implicit cloth solver.
@@ -118,6 +132,7 @@ class TowelConfig(TaskConfig):
     init_speed: float = 0.0
     target_accel: float = 100.0
     lr_z: float = 8.0
+    lr_decay: Optional[float] = None
     k_stretch: float = 1000.0
     k_bend: float = 0.03
     cloth_density: float = 0.2
@@ -141,8 +156,8 @@ class Towel(Task):
         "paper": TowelConfig(dtype="float64", n_steps=100, steps_per_segment=1, loss_start=100, loss_stride=1,
                              checkpoint=10, lr=0.8, lr_z=8.0, iters=40),
         "small": TowelConfig(dtype="float64", crop=True, particle_fraction=0.08, dt=5e-4, substeps=4, n_steps=50,
-                             steps_per_segment=5, loss_start=50, loss_stride=1, checkpoint="none", lr=0.8, lr_z=8.0,
-                             iters=20),
+                             steps_per_segment=5, loss_start=50, loss_stride=1, checkpoint="none",
+                             init_accel=(0.0, 0.0, -60.0), lr=0.4, lr_z=4.0, lr_decay=0.1, iters=20),
         "tiny": TowelConfig(dtype="float64", n_towel=4, towel_z=0.447, dx=1 / 32, crop=True,
                             particle_fraction=0.008, dt=1e-3, substeps=2, n_steps=4, steps_per_segment=2,
                             loss_start=4, loss_stride=1, checkpoint="none", init_accel=(0.0, 0.0, -100.0),
@@ -207,7 +222,11 @@ class Towel(Task):
 
     def optimizer(self):
         c = self.config
-        adam = lambda lr: optax.adam(lr, b1=c.betas[0], b2=c.betas[1])  # noqa: E731
+        if c.lr_decay is None:
+            sched = lambda lr: lr  # noqa: E731
+        else:
+            sched = lambda lr: optax.cosine_decay_schedule(lr, int(c.iters), alpha=c.lr_decay)  # noqa: E731
+        adam = lambda lr: optax.adam(sched(lr), b1=c.betas[0], b2=c.betas[1])  # noqa: E731
         opt = optax.multi_transform({"xy": adam(c.lr), "z": adam(c.lr_z)}, {"xy": "xy", "z": "z"})
         return opt if c.clip_norm is None else optax.chain(optax.clip_by_global_norm(c.clip_norm), opt)
 
