@@ -20,9 +20,9 @@ the substeps as ``cloth.step``'s f_ext, then ``cloth_collider.after_cloth_step``
   of which the same number (1k or 10k) lie near the cloth.
 
 Run from the repo root:  python benchmarks/cloth_contact.py [--quick] [--only towel,mobius,cost]
-    [--speed 0.5 --stiffness 3e4 --d-hat 0.01 --drop 0.1]
+    [--speed 1 --stiffness 3e3 --k-stretch 2000 --d-hat 0.01 --drop 0.15]
   or the towel sweep (no GIFs; appends to cloth_contact_sweep.json):
-    python benchmarks/cloth_contact.py --sweep --speeds 0.5,1,2,4 --stiffnesses 3e4 --d-hats 0.01 [--variants ...]
+    python benchmarks/cloth_contact.py --sweep --speeds 0.5,1,2,4 --stiffnesses 1e3,3e4 --k-stretch 2000 [--variants]
 Writes benchmarks/results/cloth_contact_{towel,mobius,cost}.json, cloth_contact_crossed.png and
 cloth_contact_<variant>.gif (not with --quick).
 """
@@ -54,12 +54,16 @@ K = 4  # substeps per cloth step (cloth dt 2 ms, the reference's env dt)
 TOWEL_N = 12
 TOWEL_SIZE = 0.5
 TOWEL_Y = 0.28
-DRAG_SPEED = 0.5  # corners [m/s], downward
+DRAG_SPEED = 1.0  # towel corners [m/s], downward (Fig. 2b setting, from the sweep)
+TOWEL_DROP = 0.15  # towel corner drop [m] (75 cloth steps at DRAG_SPEED)
+MOBIUS_SPEED = 0.5  # Moebius strip [m/s], downward
 BLOCK_LO, BLOCK_HI = (0.36, 0.1, 0.36), (0.64, 0.25, 0.64)
 PLASTICINE = dict(kind="plastic", E=3e4, nu=0.3, rho=1e3, yield_stress=3e3)
 D_HAT = 0.01
 SEARCH_RADIUS = 0.04
-STIFFNESS = 3e4  # penalty per unit mass [1/s^2] (particle model)
+STIFFNESS = 3e4  # penalty per unit mass [1/s^2] (particle model; Moebius and cost)
+TOWEL_STIFFNESS = 3e3  # the towel's penalty [1/s^2] (Fig. 2b setting: soft enough to pass through untraced)
+TOWEL_K_STRETCH = 2000.0  # towel membrane stiffness (cloth.make_model k_stretch), stiff enough to squash
 
 
 def plasticine_block(lo, hi, gravity=(0.0, -9.8, 0.0)):
@@ -122,15 +126,16 @@ def block_alone_top(n_frames):
     return _ALONE[n_frames]
 
 
-def run_towel(kind, traced, n_frames, gif_every, out_gif=None, speed=DRAG_SPEED, stiffness=STIFFNESS,
-              d_hat=D_HAT):
+def run_towel(kind, traced, n_frames, gif_every, out_gif=None, speed=DRAG_SPEED, stiffness=TOWEL_STIFFNESS,
+              d_hat=D_HAT, k_stretch=TOWEL_K_STRETCH):
     """One towel run: corners dragged down at ``speed`` [m/s] for ``n_frames`` cloth steps."""
     model, x = plasticine_block(BLOCK_LO, BLOCK_HI)
     m = mesh.grid(TOWEL_N, TOWEL_N, size=(TOWEL_SIZE, TOWEL_SIZE), plane="xz")
     off = 0.5 - TOWEL_SIZE / 2
     m = m.transformed(1.0, (off, TOWEL_Y, off))
     corners = (0, TOWEL_N - 1, TOWEL_N * (TOWEL_N - 1), TOWEL_N * TOWEL_N - 1)
-    cm = cloth.make_model(m, k_stretch=80.0, k_bend=2e-3, density=0.3, damping=2.0, dt=K * DT, attach=corners)
+    cm = cloth.make_model(m, k_stretch=k_stretch, k_bend=2e-3, density=0.3, damping=2.0, dt=K * DT,
+                          attach=corners)
     tm = tracing.build(m, len(x), search_radius=SEARCH_RADIUS)
     col = cloth_collider.create(tm, model, friction=0.5, d_hat=d_hat, softness=200.0, traced=traced)
     cfg = contact.ContactConfig.create(kind, band_capacity=0, stiffness=stiffness)
@@ -160,10 +165,12 @@ def run_towel(kind, traced, n_frames, gif_every, out_gif=None, speed=DRAG_SPEED,
         imgs = [render.render_frame(px, (0.85, 0.45, 0.25), radius=0.006, camera=cam, size=(160, 160),
                                     meshes=[(cx, np.asarray(m.faces), (0.3, 0.5, 0.9))]) for px, cx in frames]
         render.write_gif(np.stack(imgs), out_gif, fps=12)
-    return dict(kind=kind, traced=traced, speed=speed, stiffness=stiffness, d_hat=d_hat, n_particles=len(x),
-                n_frames=n_frames, max_crossed=max(crossed), final_crossed=crossed[-1],
-                max_above=max(above), final_above=above[-1], max_outside=max(outside), top_height_start=top0, top_height_end=top1,
-                height_loss=top0 - top1, top_height_alone=alone, squash=alone - top1, corner_drop=speed * n_frames * K * DT,
+    return dict(kind=kind, traced=traced, speed=speed, stiffness=stiffness, d_hat=d_hat, k_stretch=k_stretch,
+                n_particles=len(x), n_frames=n_frames, max_crossed=max(crossed), final_crossed=crossed[-1],
+                max_above=max(above), final_above=above[-1], max_outside=max(outside), top_height_start=top0,
+                top_height_end=top1,
+                height_loss=top0 - top1, top_height_alone=alone, squash=alone - top1,
+                corner_drop=speed * n_frames * K * DT,
                 nonfinite=int(not np.all(np.isfinite(np.asarray(s.x)))), loadavg=os.getloadavg()[0],
                 flags=int(cloth_collider.flags(cs)), wall_s=wall, crossed=crossed, above=above, outside=outside)
 
@@ -184,7 +191,7 @@ def run_mobius(kind, n_frames):
     frame = coupled_frame(model, cm, col, cfg)
     crossed = []
     for i in range(n_frames):
-        action = jnp.asarray(v - np.array([0.0, DRAG_SPEED * (i + 1) * K * DT, 0.0]), jnp.float32)
+        action = jnp.asarray(v - np.array([0.0, MOBIUS_SPEED * (i + 1) * K * DT, 0.0]), jnp.float32)
         s, cst, cs, cr = frame(s, cst, cs, action)
         crossed.append(int(cr))
     low = float(np.min(np.asarray(cst.x)[:, 1]))
@@ -237,8 +244,9 @@ def run_cost(n_total, n_near, kind, reps):
                 overhead_per_substep_ms=1e3 * over, overhead_ratio=over / t_mpm)
 
 
-SWEEP_KEYS = ("kind", "traced", "speed", "stiffness", "d_hat", "n_frames", "corner_drop", "max_crossed",
-              "final_crossed", "max_above", "final_above", "max_outside", "height_loss", "squash", "flags", "nonfinite", "wall_s", "loadavg")
+SWEEP_KEYS = ("kind", "traced", "speed", "stiffness", "d_hat", "k_stretch", "n_frames", "corner_drop",
+              "max_crossed", "final_crossed", "max_above", "final_above", "max_outside", "height_loss", "squash",
+              "flags", "nonfinite", "wall_s", "loadavg")
 
 
 def _floats(text):
@@ -260,20 +268,24 @@ def run_sweep(args):
         import json
 
         rows = json.load(open(path)).get("sweep", [])
-    key = lambda r: (r["kind"], r["traced"], r["speed"], r["stiffness"], r["d_hat"], r["n_frames"])  # noqa: E731
+    def key(r):
+        return tuple(r.get(k, TOWEL_K_STRETCH) for k in ("kind", "traced", "speed", "stiffness", "d_hat", "k_stretch",
+                                                           "n_frames"))
+
     for speed in _floats(args.speeds):
         for stiffness in _floats(args.stiffnesses):
             for d_hat in _floats(args.d_hats):
                 for tag in args.variants.split(","):
                     kind, tr = tag.split("_")
                     n = 2 if args.quick else _frames_for(args.drop, speed)
-                    r = run_towel(kind, tr == "traced", n, gif_every=0, speed=speed, stiffness=stiffness, d_hat=d_hat)
-                    r = {k: r[k] for k in SWEEP_KEYS} | dict(crossed=r["crossed"], above=r["above"], outside=r["outside"])
+                    r = run_towel(kind, tr == "traced", n, gif_every=0, speed=speed, stiffness=stiffness,
+                                  d_hat=d_hat, k_stretch=args.k_stretch)
+                    r = {k: r[k] for k in SWEEP_KEYS} | {k: r[k] for k in ("crossed", "above", "outside")}
                     rows = [q for q in rows if key(q) != key(r)] + [r]
                     print(tag, {k: r[k] for k in SWEEP_KEYS}, flush=True)
                     if not args.quick:
                         write_json("cloth_contact_sweep", dict(sweep=rows))
-    print_table([{k: r[k] for k in SWEEP_KEYS} for r in rows],
+    print_table([{k: r.get(k) for k in SWEEP_KEYS} for r in rows],
                 ["kind", "traced", "speed", "stiffness", "d_hat", "n_frames", "max_crossed", "max_above",
                  "final_above", "height_loss", "squash", "flags"])
     return rows
@@ -285,14 +297,16 @@ def main():
     ap.add_argument("--only", default="towel,mobius,cost")
     ap.add_argument("--frames", type=int, default=None,
                     help="towel cloth steps (2 ms each); default: --drop / (--speed x 2 ms)")
-    ap.add_argument("--drop", type=float, default=0.1, help="towel corner drop [m] (sets the frame count)")
+    ap.add_argument("--drop", type=float, default=TOWEL_DROP, help="towel corner drop [m] (sets the frame count)")
     ap.add_argument("--speed", type=float, default=DRAG_SPEED, help="towel corner drag speed [m/s]")
-    ap.add_argument("--stiffness", type=float, default=STIFFNESS, help="penalty stiffness per unit mass (particle)")
+    ap.add_argument("--stiffness", type=float, default=TOWEL_STIFFNESS,
+                    help="towel penalty stiffness per unit mass [1/s^2] (particle model)")
     ap.add_argument("--d-hat", type=float, default=D_HAT, help="contact band d_hat [m]")
+    ap.add_argument("--k-stretch", type=float, default=TOWEL_K_STRETCH, help="towel membrane stiffness")
     ap.add_argument("--variants", default="forecast_traced,particle_traced,particle_untraced,forecast_untraced")
     ap.add_argument("--sweep", action="store_true", help="towel sweep over --speeds x --stiffnesses x --d-hats")
     ap.add_argument("--speeds", default="0.5,1,2,4")
-    ap.add_argument("--stiffnesses", default=str(STIFFNESS))
+    ap.add_argument("--stiffnesses", default=str(TOWEL_STIFFNESS))
     ap.add_argument("--d-hats", default=str(D_HAT))
     args = ap.parse_args()
     if args.sweep:
@@ -308,7 +322,7 @@ def main():
             traced = tr == "traced"
             gif = None if args.quick else RESULTS / f"cloth_contact_{tag}.gif"
             r = run_towel(kind, traced, n_frames, gif_every=max(1, n_frames // 20), out_gif=gif, speed=args.speed,
-                          stiffness=args.stiffness, d_hat=args.d_hat)
+                          stiffness=args.stiffness, d_hat=args.d_hat, k_stretch=args.k_stretch)
             rows.append(r)
             print(tag, {k: v for k, v in r.items() if k not in ("crossed", "above", "outside")}, flush=True)
         out["towel"] = rows
