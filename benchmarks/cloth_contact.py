@@ -269,8 +269,7 @@ def run_sweep(args):
 
         rows = json.load(open(path)).get("sweep", [])
     def key(r):
-        return tuple(r.get(k, TOWEL_K_STRETCH) for k in ("kind", "traced", "speed", "stiffness", "d_hat", "k_stretch",
-                                                           "n_frames"))
+        return tuple(r[k] for k in ("kind", "traced", "speed", "stiffness", "d_hat", "k_stretch", "n_frames"))
 
     for speed in _floats(args.speeds):
         for stiffness in _floats(args.stiffnesses):
