@@ -46,7 +46,7 @@ Scene (world y-up, metres):
   speed 2.47 m/s as in ``pour``), mass 0.08 kg.  Slip walls, gravity −9.81.
 
 Actions: the servo targets of the 7 arm joints [rad], piecewise constant over
-segments (``scene.hold_actions``); the two finger targets are fixed (closed by
+segments (``tasks.base.hold``); the two finger targets are fixed (closed by
 ``squeeze`` past contact).  ``params`` (S, len(free_joints)): the targets of
 the optimised joints (``free_joints``: all seven at the paper and tiny scales,
 the wrist, joint 7, alone at the small scale); the other joints keep their
@@ -73,7 +73,8 @@ the grasp, then move the joints (smooth step) to the IK pose ``lift`` higher
 (and ``move`` further along the hand's y axis; 0 by default), then turn the
 wrist (joint 7) by ``tilt`` (2.5 rad) so that the mouth goes down over the
 tank, then hold; the servo targets are those joint angles plus the gravity
-offsets.
+offsets.  The target keeps the liquid's final positions, the bottle's start in
+the hand and, for the pose tracking, the bottle's COM and axis after every step.
 
 Deviations (none of this is in the reference code, which lacks the task):
 
@@ -101,8 +102,9 @@ Deviations (none of this is in the reference code, which lacks the task):
   Chamfer loss is rough in the actions (structure at the 1e-4…1e-2 rad scale),
   and its gradient is largest on the hold and lift segments of the shoulder
   and elbow joints, where a step along it breaks the hold; the wrist's is the
-  smallest.  The bottle's axis at the segment ends, a smooth function of the
-  wrist's targets, gives the descent the target run's turn.  Its weights make
+  smallest.  The bottle's axis at the segment ends depends on the wrist's
+  targets through the arm and the grasp, not through the liquid, and gives the
+  descent the target run's turn.  Its weights make
   the tracking part of the gradient the larger; the SGD rate is 1 / (2 w_axis)
   (one step to the tracking term's minimum where one segment's target moves
   the bottle at one tracking frame) and the clip norm only bounds a step to
