@@ -9,9 +9,12 @@ the substeps as ``cloth.step``'s f_ext, then ``cloth_collider.after_cloth_step``
   (cloth attachments) at constant speed onto a plasticine block (MPM PLASTIC).
   Variants: forecast / particle model with tracing, and both without tracing
   (unsigned distance, ``traced=False``).  Per frame: particles on the wrong side by the
-  tracing (z = 1) and, independently, particles above the towel's surface (the towel
-  as a height field over the x-z plane); the plasticine's height loss.  PNG of the
-  counts, one GIF per variant.
+  tracing (z = 1) and, independently, particles above the towel's surface under its
+  footprint (the towel as a height field over the x-z plane), and those outside the
+  footprint; the plasticine's height loss and its squash (height of the same block
+  settling with no towel minus its final height).  PNG of the counts, one GIF per
+  variant.  The defaults are the setting picked by the sweep (``--sweep``: drag speed x
+  penalty stiffness x d_hat, at a given towel stiffness and corner drop).
 * ``mobius``: a Möbius strip (``mesh.mobius``, laid horizontal) pressed down at
   constant speed into a plasticine block (all vertices attached): crossed particles.
 * ``cost``: float32, the tortilla (``mesh.hex_disc(8, 0.125)``, 384 faces): one MPM
