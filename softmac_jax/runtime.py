@@ -8,7 +8,7 @@ creates its CPU backend)::
     import softmac_jax
     softmac_jax.configure_cpu()          # first thing in a script or notebook
 
-It does two things:
+It does three things:
 
 * **CPU devices.** It asks JAX for ``n_devices`` CPU devices (default
   ``min(cores, 2)``; ``jax_num_cpu_devices``).  On XLA:CPU one device does not
@@ -22,8 +22,14 @@ It does two things:
   than XLA's own loops for the short reductions of the MPM transfers (see
   ``docs/mpm.md``).  Other jaxlib releases may not know the flag (an unknown XLA
   flag aborts the process), so it is only added on 0.10.x.
+* **XLA:CPU's MLIR fusion emitters off** (jaxlib 0.10.x only): it adds
+  ``--xla_cpu_use_fusion_emitters=false``, so fusions are compiled by XLA's
+  classic LLVM IR emitters.  The compiled programs compute the same values
+  (bit for bit on the project's checks) and about as fast, but compile in
+  roughly 40 % less time, which is most of the wall time of small scenes and of
+  the test suite (``docs/mpm.md``).
 
-Neither is applied when a JAX backend already exists (the call then returns the
+None is applied when a JAX backend already exists (the call then returns the
 reason in :class:`CpuConfig`), when the user already chose (``XLA_FLAGS`` sets the
 flag or ``--xla_force_host_platform_device_count``, or ``JAX_NUM_CPU_DEVICES`` is
 set), or when ``SOFTMAC_KEEP_XLA_FLAGS`` is set.  ``SOFTMAC_CPU_DEVICES=n``
@@ -37,6 +43,7 @@ import dataclasses
 import os
 
 YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type=-reduce"
+FUSION_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +52,7 @@ class CpuConfig:
 
     Attributes:
       ynn_flag:  whether the YNN reduce flag was added to ``XLA_FLAGS``.
+      fusion_emitters_flag: whether the fusion-emitters flag was added to ``XLA_FLAGS``.
       n_devices: the CPU device count requested from JAX (None: not changed).
       reasons:   why a setting was left alone (empty when both were applied).
     """
@@ -52,6 +60,7 @@ class CpuConfig:
     ynn_flag: bool
     n_devices: int | None
     reasons: tuple[str, ...]
+    fusion_emitters_flag: bool = False
 
 
 def _jaxlib_version() -> str:
@@ -87,7 +96,8 @@ def _device_count(n_devices) -> int:
     return int(n_devices)
 
 
-def configure_cpu(n_devices: int | None = None, *, ynn_reduce: bool = False) -> CpuConfig:
+def configure_cpu(n_devices: int | None = None, *, ynn_reduce: bool = False,
+                  fusion_emitters: bool = False) -> CpuConfig:
     """Apply the project's XLA:CPU settings; call before the first JAX computation.
 
     Args:
@@ -95,6 +105,8 @@ def configure_cpu(n_devices: int | None = None, *, ynn_reduce: bool = False) -> 
         ``min(cores, 2)``).
       ynn_reduce: keep YNNPACK's reduce fusions (default False: switch them off
         on jaxlib 0.10.x).
+      fusion_emitters: keep XLA:CPU's MLIR fusion emitters (default False: switch
+        them off on jaxlib 0.10.x, for shorter compilations).
 
     Returns:
       :class:`CpuConfig` saying what was applied and why anything was not.
@@ -119,6 +131,16 @@ def configure_cpu(n_devices: int | None = None, *, ynn_reduce: bool = False) -> 
     else:
         os.environ["XLA_FLAGS"] = (flags + " " + YNN_FLAG).strip()
         ynn = True
+    emitters = False
+    if fusion_emitters:
+        reasons.append("fusion_emitters=True keeps XLA:CPU's MLIR fusion emitters")
+    elif "xla_cpu_use_fusion_emitters" in flags:
+        reasons.append("XLA_FLAGS already sets xla_cpu_use_fusion_emitters")
+    elif not _jaxlib_version().startswith("0.10."):
+        reasons.append(f"jaxlib {_jaxlib_version()!r} is not 0.10.x: fusion-emitters flag not added")
+    else:
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + FUSION_EMITTERS_FLAG).strip()
+        emitters = True
     devices = None
     if os.environ.get("JAX_NUM_CPU_DEVICES") or "xla_force_host_platform_device_count" in flags:
         reasons.append("the CPU device count is already set by the environment")
@@ -127,4 +149,4 @@ def configure_cpu(n_devices: int | None = None, *, ynn_reduce: bool = False) -> 
 
         jax.config.update("jax_num_cpu_devices", n)
         devices = n
-    return CpuConfig(ynn, devices, tuple(reasons))
+    return CpuConfig(ynn, devices, tuple(reasons), emitters)

@@ -27,6 +27,11 @@ CACHE_VAR = "SOFTMAC_TEST_XLA_CACHE"
 
 
 def pytest_configure(config):
+    # pytest-xdist's --dist loadfile hands out files largest-first by *test count* unless told
+    # otherwise, which would put the few-test, slow files (tasks, notebooks) last and leave one
+    # worker idle at the end; keep the collection order (slowest files first, see below).
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
     path = os.environ.get(CACHE_VAR)
     if not path:
         return
@@ -82,3 +87,49 @@ _SLOW_FIRST = ("test_tasks.py", "test_notebooks.py", "test_tasks_cloth.py", "tes
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(_SLOW_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
+#: Set this variable to a file path and every test's process CPU time (user + system, all
+#: threads, setup and teardown included) is appended to it as one JSON line: where the
+#: suite's time goes, independent of the machine's load.
+CPU_LOG_VAR = "SOFTMAC_TEST_CPU_LOG"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    path = os.environ.get(CPU_LOG_VAR)
+    if not path:
+        yield
+        return
+    import json
+    import resource
+    import time
+
+    def cpu():
+        r = resource.getrusage(resource.RUSAGE_SELF)
+        return r.ru_utime + r.ru_stime
+
+    if not _COMPILE_TIMES:
+        jax.monitoring.register_event_duration_secs_listener(_record_compile_time)
+        _COMPILE_TIMES["registered"] = 0.0
+    before = dict(_COMPILE_TIMES)
+    c0, t0 = cpu(), time.perf_counter()
+    yield
+    rec = {"test": item.nodeid, "cpu_s": round(cpu() - c0, 3), "wall_s": round(time.perf_counter() - t0, 3),
+           "pid": os.getpid()}
+    for key, name in _COMPILE_EVENTS.items():
+        rec[key] = round(_COMPILE_TIMES.get(name, 0.0) - before.get(name, 0.0), 3)
+    with open(path, "a") as f:
+        f.write(json.dumps(rec) + "\n")
+
+
+#: JAX's compile-stage duration events, summed per test in the CPU log (wall seconds).
+_COMPILE_EVENTS = {"trace_s": "/jax/core/compile/jaxpr_trace_duration",
+                   "lower_s": "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                   "compile_s": "/jax/core/compile/backend_compile_duration"}
+_COMPILE_TIMES: dict = {}
+
+
+def _record_compile_time(event, duration, **_):
+    if event in _COMPILE_EVENTS.values():
+        _COMPILE_TIMES[event] = _COMPILE_TIMES.get(event, 0.0) + duration

@@ -18,7 +18,7 @@ out = dict(before=before, after=after, n_cfg_before=n_cfg_before,
            n_cfg_after=jax.config.jax_num_cpu_devices)
 if len(sys.argv) > 1:
     cfg = softmac_jax.configure_cpu(int(sys.argv[1]))
-    out.update(ynn=cfg.ynn_flag, n_devices=cfg.n_devices, reasons=list(cfg.reasons),
+    out.update(ynn=cfg.ynn_flag, emitters=cfg.fusion_emitters_flag, n_devices=cfg.n_devices, reasons=list(cfg.reasons),
                flags=os.environ.get("XLA_FLAGS", ""))
     jax.numpy.zeros(1).block_until_ready()
     again = softmac_jax.configure_cpu()
@@ -52,6 +52,8 @@ def test_configure_cpu_sets_devices_and_reports_when_late():
         assert "--xla_cpu_experimental_ynn_fusion_type=-reduce" in out["flags"]
     else:
         assert any("YNN" in r or "jaxlib" in r for r in out["reasons"])
+    assert out["emitters"] == ("--xla_cpu_use_fusion_emitters=false" in out["flags"])
+    assert out["emitters"] or any("fusion-emitters" in r for r in out["reasons"])
     # after a computation created the backend, a second call changes nothing and says why
     assert any("backend already exists" in r for r in out["late_reasons"])
 
