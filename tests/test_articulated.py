@@ -245,6 +245,14 @@ def _force_scale(ref):
     return np.linalg.norm(ref["mass"]) * (np.linalg.norm(ref["qd"]) ** 2 + 9.81)
 
 
+def _vel_scale(ref):
+    """Natural size of a link COM velocity: ‖ω‖ times the links' largest COM distance
+    from the origin.  The door's COM velocity vanishes exactly (its COM is on the
+    hinge axis), so a relative error against it alone divides round-off (1e-18 m/s
+    seen) by zero."""
+    return np.linalg.norm(ref["ang_vel"]) * np.max(np.linalg.norm(ref["xipos"], axis=-1))
+
+
 def test_forward_kinematics(probed):
     name, dt, out, refs = probed
     assert out["xpos"].dtype == jnp.dtype(dt)
@@ -268,7 +276,7 @@ def test_link_velocities_and_quat(probed):
     """The coupling interface: COM velocity and angular velocity of each link
     (``mj_objectVelocity``), and the quaternion of ``rot``."""
     name, dt, out, refs = probed
-    assert _max_rel(out, refs, "vel") <= QACC_TOL[dt], (name, dt)
+    assert _max_rel(out, refs, "vel", _vel_scale) <= QACC_TOL[dt], (name, dt)
     assert _max_rel(out, refs, "ang_vel") <= QACC_TOL[dt], (name, dt)
     for i, r in enumerate(refs):
         mats = np.stack([np.zeros(9)] * len(r["xmat"]))
