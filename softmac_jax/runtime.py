@@ -25,8 +25,9 @@ It does three things:
 * **XLA:CPU's MLIR fusion emitters off** (jaxlib 0.10.x only): it adds
   ``--xla_cpu_use_fusion_emitters=false``, so fusions are compiled by XLA's
   classic LLVM IR emitters.  The compiled programs compute the same values
-  (bit for bit on the project's checks) and about as fast, but compile in
-  roughly 40 % less time, which is most of the wall time of small scenes and of
+  up to round-off (bit for bit on MPM rollouts; ulp-level differences
+  elsewhere, which a chaotic optimisation can amplify) and run about as fast,
+  but compile in roughly 40 % less time, which is most of the wall time of small scenes and of
   the test suite (``docs/mpm.md``).
 
 None is applied when a JAX backend already exists (the call then returns the
