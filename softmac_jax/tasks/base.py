@@ -202,6 +202,16 @@ class Task:
         """() loss of one loss frame."""
         raise NotImplementedError
 
+    @property
+    def track_frames(self) -> tuple:
+        """Coupled-step counts after which :meth:`track_loss` is added (default: none)."""
+        return ()
+
+    def track_loss(self, obs, target, k) -> jax.Array:
+        """() per-step term added after coupled step ``k + 1`` for ``k + 1`` in :attr:`track_frames`
+        (e.g. a pose-tracking term; ``k`` a traced step index)."""
+        raise NotImplementedError
+
     def target_actions(self, sc: scene.Scene) -> scene.SceneAction:
         """The hand-made action sequence whose forward run makes the target."""
         raise NotImplementedError
@@ -266,7 +276,8 @@ class Task:
     # -- loss ---------------------------------------------------------------------
 
     def loss(self, params, target, sc: Optional[scene.Scene] = None, state0=None) -> jax.Array:
-        """() the task loss of ``params`` (sum of the frame losses over ``loss_frames``).
+        """() the task loss of ``params``: the frame losses summed over ``loss_frames``, plus
+        :meth:`track_loss` summed over :attr:`track_frames` (one scan).
 
         ``sc``/``state0`` default to the task's own (pass them explicitly inside
         a jitted function so that they are arguments, not constants).
@@ -278,17 +289,33 @@ class Task:
         weights[np.asarray(self.loss_frames, int) - 1] = 1.0
         remat = self.config.checkpoint != "none" and sc.substeps > 1
         zero = jnp.zeros((), self.dtype)
+        if not self.track_frames:
+            def body(carry, xs):
+                st, acc = carry
+                a, w = xs
+                st = scene.step(sc, st, a, remat_substeps=remat)
+                term = jax.lax.cond(w > 0, lambda s: self.frame_loss(self.observe(sc, s), target).astype(zero.dtype),
+                                    lambda s: zero, st)
+                return (st, acc + term), None
 
-        def body(carry, xs):
-            st, acc = carry
-            a, w = xs
-            st = scene.step(sc, st, a, remat_substeps=remat)
-            term = jax.lax.cond(w > 0, lambda s: self.frame_loss(self.observe(sc, s), target).astype(zero.dtype),
-                                lambda s: zero, st)
-            return (st, acc + term), None
+            xs = (actions, jnp.asarray(weights, self.dtype))
+        else:
+            w_track = np.zeros(self.n_steps)
+            w_track[np.asarray(self.track_frames, int) - 1] = 1.0
 
-        (_, total), _ = checkpointed_scan(body, (state0, zero), (actions, jnp.asarray(weights, self.dtype)),
-                                          self.n_steps, self.config.checkpoint)
+            def body(carry, xs):
+                st, acc = carry
+                a, wf, wt, k = xs
+                st = scene.step(sc, st, a, remat_substeps=remat)
+
+                def term(s):  # both terms in one branch: one observation
+                    obs = self.observe(sc, s)
+                    return (wf * self.frame_loss(obs, target) + wt * self.track_loss(obs, target, k)).astype(zero.dtype)
+
+                return (st, acc + jax.lax.cond(wf + wt > 0, term, lambda s: zero, st)), None
+
+            xs = (actions, jnp.asarray(weights, self.dtype), jnp.asarray(w_track, self.dtype), jnp.arange(self.n_steps))
+        (_, total), _ = checkpointed_scan(body, (state0, zero), xs, self.n_steps, self.config.checkpoint)
         return total
 
     def value_and_grad(self, params, target):

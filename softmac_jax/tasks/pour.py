@@ -102,7 +102,6 @@ import optax
 
 from softmac_jax import articulated, contact, mpm, scene, sdf
 from softmac_jax import articulated_build as ab
-from softmac_jax.scan import checkpointed_scan
 from softmac_jax.tasks import assets, losses
 from softmac_jax.tasks.base import Task, TaskConfig, body_links, hold
 
@@ -320,38 +319,6 @@ class Pour(Task):
         if not self.tracking:
             return ()
         return tuple(sorted(set(int(k) for k in self.config.track_frames) | set(self.loss_frames)))
-
-    def loss(self, params, target, sc=None, state0=None):
-        """Σ frame_loss over ``loss_frames`` + Σ track_loss over :attr:`track_frames` (one scan)."""
-        if not self.tracking:
-            return super().loss(params, target, sc, state0)
-        sc = self.scene if sc is None else sc
-        state0 = self.state0 if state0 is None else state0
-        actions = self.actions(sc, params)
-        kind = np.zeros(self.n_steps, np.int32)  # 0: nothing, 1: tracking only, 2: frame loss + tracking
-        kind[np.asarray(self.track_frames, int) - 1] = 1
-        kind[np.asarray(self.loss_frames, int) - 1] = 2
-        remat = self.config.checkpoint != "none" and sc.substeps > 1
-        zero = jnp.zeros((), self.dtype)
-
-        def body(carry, xs):
-            st, acc = carry
-            a, kd, k = xs
-            st = scene.step(sc, st, a, remat_substeps=remat)
-
-            def track(s):
-                return self.track_loss(self.observe(sc, s), target, k).astype(zero.dtype)
-
-            def full(s):
-                obs = self.observe(sc, s)
-                return (self.frame_loss(obs, target) + self.track_loss(obs, target, k)).astype(zero.dtype)
-
-            term = jax.lax.switch(kd, (lambda s: zero, track, full), st)
-            return (st, acc + term), None
-
-        xs = (actions, jnp.asarray(kind), jnp.arange(self.n_steps))
-        (_, total), _ = checkpointed_scan(body, (state0, zero), xs, self.n_steps, self.config.checkpoint)
-        return total
 
     # -- target -----------------------------------------------------------------------
 

@@ -124,7 +124,6 @@ import optax
 
 from softmac_jax import articulated, contact, mjcf, mpm, rigid_contact, scene, sdf
 from softmac_jax import articulated_build as ab
-from softmac_jax.scan import checkpointed_scan
 from softmac_jax.tasks import assets, losses
 from softmac_jax.tasks.base import Task, TaskConfig, hold
 
@@ -453,34 +452,10 @@ class PourFranka(Task):
         c = self.config
         return bool(c.track_frames) and (c.w_track > 0 or c.w_axis > 0)
 
-    def loss(self, params, target, sc=None, state0=None):
-        """Σ frame_loss over ``loss_frames`` + Σ track_loss over ``config.track_frames`` (one scan)."""
-        if not self.tracking:
-            return super().loss(params, target, sc, state0)
-        sc = self.scene if sc is None else sc
-        state0 = self.state0 if state0 is None else state0
-        actions = self.actions(sc, params)
-        w_frame = np.zeros(self.n_steps)
-        w_frame[np.asarray(self.loss_frames, int) - 1] = 1.0
-        w_trk = np.zeros(self.n_steps)
-        w_trk[np.asarray(self.config.track_frames, int) - 1] = 1.0
-        remat = self.config.checkpoint != "none" and sc.substeps > 1
-        zero = jnp.zeros((), self.dtype)
-
-        def body(carry, xs):
-            st, acc = carry
-            a, wf, wt, k = xs
-            st = scene.step(sc, st, a, remat_substeps=remat)
-
-            def term(s):  # both terms in one branch
-                obs = self.observe(sc, s)
-                return (wf * self.frame_loss(obs, target) + wt * self.track_loss(obs, target, k)).astype(zero.dtype)
-
-            return (st, acc + jax.lax.cond(wf + wt > 0, term, lambda s: zero, st)), None
-
-        xs = (actions, jnp.asarray(w_frame, self.dtype), jnp.asarray(w_trk, self.dtype), jnp.arange(self.n_steps))
-        (_, total), _ = checkpointed_scan(body, (state0, zero), xs, self.n_steps, self.config.checkpoint)
-        return total
+    @property
+    def track_frames(self) -> tuple:
+        """``config.track_frames`` when the tracking term is on, else ()."""
+        return tuple(self.config.track_frames) if self.tracking else ()
 
     # -- target -----------------------------------------------------------------------
 
