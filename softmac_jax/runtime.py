@@ -97,6 +97,21 @@ def _device_count(n_devices) -> int:
     return int(n_devices)
 
 
+def _add_flag(flag: str, key: str, what: str, user_flags: str, reasons: list, declined) -> bool:
+    """Append a jaxlib-0.10.x XLA flag to ``XLA_FLAGS`` unless declined (the reason given), the
+    user's ``XLA_FLAGS`` already names ``key``, or jaxlib is another release; say why in ``reasons``."""
+    if declined:
+        reasons.append(declined)
+    elif key in user_flags:
+        reasons.append(f"XLA_FLAGS already sets {key}")
+    elif not _jaxlib_version().startswith("0.10."):
+        reasons.append(f"jaxlib {_jaxlib_version()!r} is not 0.10.x: {what} not added")
+    else:
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+        return True
+    return False
+
+
 def configure_cpu(n_devices: int | None = None, *, ynn_reduce: bool = False,
                   fusion_emitters: bool = False) -> CpuConfig:
     """Apply the project's XLA:CPU settings; call before the first JAX computation.
@@ -122,26 +137,10 @@ def configure_cpu(n_devices: int | None = None, *, ynn_reduce: bool = False,
     if backend_exists():
         return CpuConfig(False, None, ("a JAX backend already exists: call configure_cpu() before any JAX computation",))
     flags = os.environ.get("XLA_FLAGS", "")
-    ynn = False
-    if ynn_reduce:
-        reasons.append("ynn_reduce=True keeps YNNPACK's reduce fusions")
-    elif "xla_cpu_experimental_ynn_fusion_type" in flags:
-        reasons.append("XLA_FLAGS already sets the YNN fusion types")
-    elif not _jaxlib_version().startswith("0.10."):
-        reasons.append(f"jaxlib {_jaxlib_version()!r} is not 0.10.x: YNN flag not added")
-    else:
-        os.environ["XLA_FLAGS"] = (flags + " " + YNN_FLAG).strip()
-        ynn = True
-    emitters = False
-    if fusion_emitters:
-        reasons.append("fusion_emitters=True keeps XLA:CPU's MLIR fusion emitters")
-    elif "xla_cpu_use_fusion_emitters" in flags:
-        reasons.append("XLA_FLAGS already sets xla_cpu_use_fusion_emitters")
-    elif not _jaxlib_version().startswith("0.10."):
-        reasons.append(f"jaxlib {_jaxlib_version()!r} is not 0.10.x: fusion-emitters flag not added")
-    else:
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + FUSION_EMITTERS_FLAG).strip()
-        emitters = True
+    ynn = _add_flag(YNN_FLAG, "xla_cpu_experimental_ynn_fusion_type", "YNN flag", flags, reasons,
+                    "ynn_reduce=True keeps YNNPACK's reduce fusions" if ynn_reduce else None)
+    emitters = _add_flag(FUSION_EMITTERS_FLAG, "xla_cpu_use_fusion_emitters", "fusion-emitters flag", flags, reasons,
+                         "fusion_emitters=True keeps XLA:CPU's MLIR fusion emitters" if fusion_emitters else None)
     devices = None
     if os.environ.get("JAX_NUM_CPU_DEVICES") or "xla_force_host_platform_device_count" in flags:
         reasons.append("the CPU device count is already set by the environment")
