@@ -75,7 +75,7 @@ def print_table(rows: list[dict[str, Any]], columns: list[str] | None = None) ->
     """Print rows (dicts) as an aligned text table."""
     if not rows:
         return
-    columns = columns or list(rows[0])
+    columns = columns or list(dict.fromkeys(k for r in rows for k in r))  # every row's keys, first-seen order
     fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
     width = {c: max(len(c), *(len(fmt(r.get(c, ""))) for r in rows)) for c in columns}
     print("  ".join(c.ljust(width[c]) for c in columns))

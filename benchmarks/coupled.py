@@ -27,7 +27,8 @@ Sections (each a block of the JSON and a printed table):
   relative to the reference's motion, and their sum as a score).
 * ``batch``: ``jax.vmap`` over 1 … 64 small door scenes (different ball
   velocities and gripper forces), scenes/s, plot ``coupled_batch.png``:
-  target ≥ 3× at batch 8 vs 1.
+  target ≥ 3× at batch 8 vs 1; with several local devices (``configure_cpu``
+  gives two on CPU) also the same batch sharded over them (``jax.sharding``).
 
 Run from the repo root: ``python benchmarks/coupled.py [--quick] [--only SECTION ...]
 [--out NAME]`` (``--quick``: tiny sizes, writes ``coupled_quick.json``; the full run
@@ -48,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from benchmarks._common import RESULTS, print_table, timeit, write_json  # noqa: E402
 
 import jax  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -424,6 +426,7 @@ def bench_batch(quick: bool):
     sizes = (1, 2, 8) if quick else (1, 2, 4, 8, 16, 32, 64)
     T, repeat = (2, 1) if quick else (20, 3)
     sc, st = door_scene(n_grid=16, K=2, dtype=jnp.float32)
+    devices = jax.local_devices()
     rows = []
     rng = np.random.default_rng(0)
     for B in sizes:
@@ -439,10 +442,21 @@ def bench_batch(quick: bool):
         _block(f(v, a))
         compile_s = time.perf_counter() - t0
         t = timeit(lambda: _block(f(v, a)), repeat=repeat)
-        rows.append(dict(batch=B, steps=T, seconds=t, scenes_per_s=B / t, compile_s=compile_s))
+        row = dict(batch=B, steps=T, seconds=t, scenes_per_s=B / t, compile_s=compile_s)
+        # the same batch split over the local devices (jax.sharding), where it divides evenly
+        n_dev = len(devices)
+        if n_dev > 1 and B % n_dev == 0:
+            shard = NamedSharding(Mesh(np.asarray(devices), ("scenes",)), PartitionSpec("scenes"))
+            v_sh, a_sh = jax.device_put((v, a), shard)
+            _block(f(v_sh, a_sh))
+            t_sh = timeit(lambda: _block(f(v_sh, a_sh)), repeat=repeat)
+            row.update(seconds_sharded=t_sh, scenes_per_s_sharded=B / t_sh, devices=n_dev)
+        rows.append(row)
     base = rows[0]["scenes_per_s"]
     for r in rows:
         r["speedup_vs_1"] = r["scenes_per_s"] / base
+        if "scenes_per_s_sharded" in r:
+            r["speedup_sharded_vs_1"] = r["scenes_per_s_sharded"] / base
     return rows
 
 
@@ -455,6 +469,10 @@ def plot_batch(rows, path):
     b = [r["batch"] for r in rows]
     fig, ax = plt.subplots(figsize=(5, 3.5))
     ax.plot(b, [r["scenes_per_s"] for r in rows], "o-", label="vmap")
+    sh = [r for r in rows if "scenes_per_s_sharded" in r]
+    if sh:
+        ax.plot([r["batch"] for r in sh], [r["scenes_per_s_sharded"] for r in sh], "s-",
+                label=f"vmap, sharded over {sh[0]['devices']} devices")
     ax.plot(b, [rows[0]["scenes_per_s"] * x for x in b], "k:", lw=0.8, label="linear")
     ax.set_xscale("log", base=2)
     ax.set_yscale("log")
