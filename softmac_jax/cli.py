@@ -138,6 +138,8 @@ def main(argv=None) -> int:
     v.add_argument("run_dir", type=Path, help="a run directory of softmac run")
     v.add_argument("--frames", type=int, default=48, help="frames per trajectory (default 48)")
     v.add_argument("--size", type=int, default=200, help="panel size in pixels (default 200)")
+    v.add_argument("--best", action="store_true", help="draw the lowest-loss iterate (best.npz) instead of the "
+                   "last one, into render_best.gif")
     v.add_argument("--no-compile-cache", action="store_true", help="do not use the persistent XLA cache")
     d = sub.add_parser("demo", help="elastic cube dropped on a plasticine slab (3D), written as a GIF")
     d.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
@@ -212,12 +214,15 @@ def _run_or_render(args) -> int:
         ratio = summary.get("final_over_initial")
         print(f"{args.task} ({args.scale}): loss {summary['initial_loss']:.4g} -> {summary['final_loss']:.4g}"
               + (f" ({ratio:.3f} of the initial)" if ratio is not None else "")
-              + f" in {summary['iterations']} iterations, {summary['wall_s']:.0f} s; wrote {out}")
+              + f" in {summary['iterations']} iterations, {summary['wall_s']:.0f} s"
+              + (f"; lowest {summary['best_loss']:.4g} at iteration {summary['best_iteration']} (best.npz)"
+                 if summary.get("best_iteration") not in (None, summary["iterations"]) else "")
+              + f"; wrote {out}")
         return 0
     try:
         if not args.no_compile_cache:
             _enable_compile_cache(_cache_root() / "xla")
-        gif = runner.render(args.run_dir, n_frames=args.frames, size=args.size)
+        gif = runner.render(args.run_dir, n_frames=args.frames, size=args.size, best=args.best)
     except runner.RunError as e:
         print(f"softmac render: error: {e}", file=sys.stderr)
         return 2

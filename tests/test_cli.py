@@ -119,3 +119,40 @@ def test_run_stops_on_a_non_finite_loss(tmp_path, capsys, monkeypatch):
     assert [json.loads(x)["iter"] for x in (out / "log.jsonl").read_text().splitlines()] == [0]
     assert cli.main(base + ["--resume"]) == 0  # the third call is finite again
     assert [json.loads(x)["iter"] for x in (out / "log.jsonl").read_text().splitlines()] == [0, 1, 2]
+
+
+def test_run_keeps_the_lowest_loss_iterate(tmp_path, monkeypatch):
+    """best.npz holds the iterate of lowest loss (here iteration 1 of losses 3, 1, final 2;
+    resumed: 4 at iteration 2, final 5), also across a resume; summary and
+    load_run(best=True) report it."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from softmac_jax.tasks import door, runner
+    from softmac_jax.tasks.base import load_npz
+
+    monkeypatch.setenv("SOFTMAC_JAX_TASK_CACHE", str(tmp_path / "cache"))
+    losses = iter([3.0, 1.0, 2.0, 4.0, 5.0])
+
+    def fake(self, params, target):  # the door's target is analytic: nothing compiles
+        return jnp.asarray(next(losses)), jax.tree.map(lambda a: jnp.ones_like(a), params)
+
+    monkeypatch.setattr(door.Door, "value_and_grad", fake)
+    out = tmp_path / "door"
+    after = {}
+
+    def grab(i, rec):  # the parameters after update i, as the checkpoint holds them
+        after[i + 1] = {k: v for k, v in load_npz(out / "checkpoint.npz").items() if k.startswith("p")}
+
+    s = runner.run("door", "tiny", 2, 0, out, quiet=True, progress=grab)  # losses 3, 1; final 2
+    assert (s["best_loss"], s["best_iteration"]) == (1.0, 1)
+    s = runner.run("door", "tiny", 3, 0, out, resume=True, quiet=True, progress=grab)  # loss 4 at iteration 2
+    assert (s["best_loss"], s["best_iteration"]) == (1.0, 1) and s["final_loss"] == 5.0
+    best = load_npz(out / "best.npz")
+    assert int(best["iteration"]) == 1 and float(best["loss"]) == 1.0
+    for k, v in after[1].items():
+        np.testing.assert_array_equal(best[k], v)
+    _, _, p0, p_best, _ = runner.load_run(out, best=True)
+    np.testing.assert_array_equal(jax.tree.leaves(p_best)[0], after[1]["p000"])
+    assert not np.array_equal(jax.tree.leaves(p_best)[0], jax.tree.leaves(p0)[0])

@@ -11,8 +11,12 @@
                       loss and gradient-norm histories (plain arrays, no pickle)
       log.jsonl       one JSON line per iteration: iter, loss, grad_norm,
                       s_per_iter, wall_s, load (1-minute load average)
+      best.npz        the iterate of lowest loss so far: its iteration (0: the
+                      initial parameters; ``iterations``: the final ones), its
+                      loss and its parameter leaves "p…"
       loss.png        the loss curve
-      summary.json    initial and final loss, their ratio, wall time, load
+      summary.json    initial, final and best loss, the final/initial ratio, wall
+                      time, load
 
 The checkpoint is written atomically (a temporary file and a rename) after each
 update, so an interrupted run (Ctrl-C, a kill) leaves a directory that
@@ -25,7 +29,9 @@ directory resumable at the last finite iterate.
 
 :func:`render` writes ``RUN_DIR/render.gif``: the initial and the optimised
 trajectory side by side (particles, the rigid bodies and the cloths as shaded
-meshes), drawn by :class:`Drawing`.
+meshes), drawn by :class:`Drawing`; ``render(..., best=True)`` draws the best
+iterate instead of the final one (contact-rich losses need not decrease
+monotonically, and the lowest-loss iterate is often the one a user wants).
 
 Bad arguments raise :class:`RunError` before anything is written.
 """
@@ -208,6 +214,7 @@ def run(task_name: str, scale: str = "small", iters: Optional[int] = None, seed:
         start = int(ck["iteration"])
         hist_loss, hist_gn = list(map(float, ck["loss"])), list(map(float, ck["grad_norm"]))
         lines = [x for x in _read_log(out / "log.jsonl") if x.get("iter", 1 << 30) < start]
+        best = _read_best(out)
         if len(lines) != start:  # a line lost to an interrupt between checkpoint and log: rebuild from the history
             lines = [dict(iter=i, loss=hist_loss[i], grad_norm=hist_gn[i]) for i in range(start)]
     else:
@@ -222,6 +229,8 @@ def run(task_name: str, scale: str = "small", iters: Optional[int] = None, seed:
         save_npz_atomic(out / "target.npz", {k: np.asarray(v) for k, v in target.items()})
         params, opt_state = params0, opt.init(params0)
         start, hist_loss, hist_gn, lines = 0, [], [], []
+        best = None
+        (out / "best.npz").unlink(missing_ok=True)
         _save_checkpoint(out, 0, params, opt_state, hist_loss, hist_gn)
         _write_log(out / "log.jsonl", lines)
     meta = _read_json(out / "run.json")
@@ -248,6 +257,9 @@ def run(task_name: str, scale: str = "small", iters: Optional[int] = None, seed:
                            f"stopped before updating: {out} holds the {i} completed iterations "
                            f"(resume it with --resume, e.g. after changing the precision or the learning rate)")
                 break
+            if best is None or loss < best[1]:
+                best = (i, loss)
+                _save_best(out, i, loss, params)
             new_params, new_opt = task.update(params, opt_state, grads)
             jax.block_until_ready(new_params)
             dt = time.perf_counter() - t0
@@ -274,12 +286,17 @@ def run(task_name: str, scale: str = "small", iters: Optional[int] = None, seed:
                    wall_s=round(time.perf_counter() - t_start, 2), load=round(os.getloadavg()[0], 2))
     if stopped is not None:
         summary["final_loss"] = hist_loss[-1] if hist_loss else None
+        summary.update(best_loss=best[1] if best else None, best_iteration=best[0] if best else None)
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
     elif not interrupted:
         final = float(task.value_and_grad(params, target)[0])
         summary["final_loss"] = final
+        if np.isfinite(final) and (best is None or final < best[1]):
+            best = (len(hist_loss), final)
+            _save_best(out, best[0], final, params)
         if hist_loss:
             summary["final_over_initial"] = final / hist_loss[0] if hist_loss[0] else None
+        summary.update(best_loss=best[1] if best else None, best_iteration=best[0] if best else None)
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
 
@@ -300,17 +317,33 @@ def _load_init(task, out: pathlib.Path):
     return unflatten_leaves(task.params_like(), load_npz(out / "init.npz"), "p", "init.npz")
 
 
+def _save_best(out, iteration, loss, params):
+    save_npz_atomic(out / "best.npz", {"iteration": np.asarray(iteration), "loss": np.asarray(loss, np.float64),
+                                       **flatten_leaves(params, "p")})
+
+
+def _read_best(out: pathlib.Path):
+    """(iteration, loss) of ``best.npz``, or None (a run from before the file existed)."""
+    if not (out / "best.npz").exists():
+        return None
+    b = load_npz(out / "best.npz")
+    return int(b["iteration"]), float(b["loss"])
+
+
 def _save_checkpoint(out, iteration, params, opt_state, hist_loss, hist_gn):
     save_npz_atomic(out / "checkpoint.npz", {
         "iteration": np.asarray(iteration), **flatten_leaves(params, "p"), **flatten_leaves(opt_state, "o"),
         "loss": np.asarray(hist_loss, np.float64), "grad_norm": np.asarray(hist_gn, np.float64)})
 
 
-def load_run(run_dir):
+def load_run(run_dir, best: bool = False):
     """(task, run.json dict, initial params, optimised params, target) of a run directory.
 
+    The optimised params are the last iterate's, or with ``best=True`` those of
+    the lowest-loss iterate (``best.npz``).
+
     Raises:
-      RunError: not a run directory.
+      RunError: not a run directory, or ``best=True`` and no ``best.npz``.
     """
     run_dir = pathlib.Path(run_dir)
     if not (run_dir / "run.json").exists():
@@ -322,8 +355,10 @@ def load_run(run_dir):
     _enable_precision(cls, meta["scale"], meta["dtype"])
     task = cls(meta["scale"], seed=int(meta["seed"]), dtype=meta["dtype"])
     params0 = _load_init(task, run_dir)
-    ck = load_npz(run_dir / "checkpoint.npz")
-    params = unflatten_leaves(params0, ck, "p", "checkpoint.npz")
+    name = "best.npz" if best else "checkpoint.npz"
+    if not (run_dir / name).exists():
+        raise RunError(f"{run_dir}: no {name} (best.npz is written from the first iteration on)")
+    params = unflatten_leaves(params0, load_npz(run_dir / name), "p", name)
     target = {k: task.cast(v) for k, v in load_npz(run_dir / "target.npz").items()}
     return task, meta, params0, params, target
 
@@ -479,8 +514,12 @@ def cutaway_faces(vertices, faces, origin, axis, camera) -> np.ndarray:
     return f[keep]
 
 
-def render(run_dir, *, n_frames: int = 48, size: int = 200, fps: float = 12.0) -> pathlib.Path:
+def render(run_dir, *, n_frames: int = 48, size: int = 200, fps: float = 12.0, best: bool = False) -> pathlib.Path:
     """Write ``RUN_DIR/render.gif``: initial | optimised trajectory (| target), side by side.
+
+    ``best=True``: the optimised panel is the lowest-loss iterate (``best.npz``,
+    labelled with its iteration), and the files are ``render_best.gif`` and
+    ``render_best_last.png``.
 
     Particles are drawn with their material colours, every collider (link
     geoms and static colliders) as a flat-shaded mesh in its pose (bottles and
@@ -496,7 +535,8 @@ def render(run_dir, *, n_frames: int = 48, size: int = 200, fps: float = 12.0) -
     from softmac_jax import render as rd
 
     run_dir = pathlib.Path(run_dir)
-    task, meta, p0, p1, target = load_run(run_dir)
+    task, meta, p0, p1, target = load_run(run_dir, best=best)
+    panel = f"best (it. {_read_best(run_dir)[0]})" if best else "optimised"
     every = _frame_every(task.n_steps, n_frames)
     obs = [jax.tree.map(np.asarray, task.simulate(task.actions(task.scene, p), every)[1]) for p in (p0, p1)]
     drawing = Drawing(task, obs, size=size)
@@ -507,12 +547,13 @@ def render(run_dir, *, n_frames: int = 48, size: int = 200, fps: float = 12.0) -
     n = obs[0]["x"].shape[0]
     for i in range(n):
         row = [_label(drawing.draw(jax.tree.map(lambda a: a[i], o)), name)
-               for o, name in zip(obs, ("initial", "optimised"))]
+               for o, name in zip(obs, ("initial", panel))]
         if static_target is not None:
             row.append(static_target)
         frames.append(np.concatenate(row, axis=1))
-    gif = rd.write_gif(np.stack(frames), run_dir / "render.gif", fps=fps)
-    rd.save_png(frames[-1], run_dir / "render_last.png")
+    stem = "render_best" if best else "render"
+    gif = rd.write_gif(np.stack(frames), run_dir / f"{stem}.gif", fps=fps)
+    rd.save_png(frames[-1], run_dir / f"{stem}_last.png")
     return gif
 
 
