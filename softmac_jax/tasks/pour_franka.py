@@ -46,7 +46,9 @@ Scene (world y-up, metres):
   speed 2.47 m/s as in ``pour``), mass 0.08 kg.  Slip walls, gravity −9.81.
 
 Actions: the servo targets of the 7 arm joints [rad], piecewise constant over
-segments (``tasks.base.hold``); the two finger targets are fixed (closed by
+segments (``tasks.base.hold``), or at the small scale (``ramp``) piecewise
+linear through the segments' values at their mid-times
+(:func:`ramp_weights`); the two finger targets are fixed (closed by
 ``squeeze`` past contact).  ``params`` (S, len(free_joints)): the targets of
 the optimised joints (``free_joints``: all seven at the paper and tiny scales,
 the wrist, joint 7, alone at the small scale); the other joints keep their
@@ -105,10 +107,18 @@ Deviations (none of this is in the reference code, which lacks the task):
   smallest.  The bottle's axis at the segment ends depends on the wrist's
   targets through the arm and the grasp, not through the liquid, and gives the
   descent the target run's turn.  Its weights make
-  the tracking part of the gradient the larger; the SGD rate is 1 / (2 w_axis)
-  (one step to the tracking term's minimum where one segment's target moves
-  the bottle at one tracking frame) and the clip norm only bounds a step to
-  2 rad.
+  the tracking part of the gradient the larger.
+* Small scale: the servo targets ramp linearly between the segments' values
+  (``ramp``) instead of jumping at the segment boundaries (the paper holds each
+  segment's value).  The wrist's servo saturates (force range ±12 N·m) after a
+  jump of its target of more than a few hundredths of a radian, and while it is
+  saturated the loss does not depend on that segment's target (its gradient is
+  exactly zero there): held targets leave whole segments on such plateaus.
+* Small scale: SGD's rate drops from ``lr`` to a quarter of it after the second
+  update (``lr_steps``; the paper's SGD has one rate).  The first two clipped
+  steps (norm ≤ ``lr`` × ``clip_norm`` = 2 rad) give the wrist most of the
+  target's turn; at the full rate the later steps overshoot, the loss
+  oscillates and where the run ends depends on round-off.
 * Precision: float64 (as ``pour``; the liquid's gradients).
 """
 
@@ -240,6 +250,10 @@ class PourFrankaConfig(TaskConfig):
                       others keep their initial targets (all seven by default).
       track_frames:   coupled-step counts after which the pose-tracking term is taken.
       w_track, w_axis: weights of the pose-tracking term [1/m², 1]; 0 turns it off.
+      lr_steps:       ((update, factor), ...): the SGD rate is multiplied by ``factor`` from
+                      that update on (``optax.piecewise_constant_schedule``; () constant).
+      ramp:           servo targets interpolated linearly between the segments' mid-times
+                      (held before the first and after the last) instead of held per segment.
     """
 
     dx: float = 1 / 64
@@ -265,6 +279,8 @@ class PourFrankaConfig(TaskConfig):
     track_frames: tuple = ()
     w_track: float = 0.0
     w_axis: float = 0.0
+    lr_steps: tuple = ()
+    ramp: bool = False
 
 
 class PourFranka(Task):
@@ -280,7 +296,7 @@ class PourFranka(Task):
                                   loss_start=1000, loss_stride=20, checkpoint=100, lr=0.01, clip_norm=200.0,
                                   pose_times=(0.03, 0.15, 0.4), init_tilt=1.5, band_capacity=0.0, iters=7,
                                   dtype="float64", free_joints=(6,), track_frames=tuple(range(100, 1201, 100)),
-                                  w_track=50.0, w_axis=50.0),
+                                  w_track=50.0, w_axis=50.0, ramp=True, lr_steps=((2, 0.25),)),
         "tiny": PourFrankaConfig(dx=1 / 16, n_particles=64, n_steps=8, steps_per_segment=2, loss_start=4,
                                  loss_stride=2, checkpoint="none", lr=0.2, clip_norm=1.0, points_per_geom=60,
                                  pose_times=(0.001, 0.004, 0.008), lift=0.01, tilt=0.2, band_capacity=0.0,
@@ -417,13 +433,18 @@ class PourFranka(Task):
 
     def actions(self, sc, params):
         n = self.config.steps_per_segment
-        arm = hold(self.full_targets(params), n)
+        full = self.full_targets(params)
+        if self.config.ramp:
+            arm = jnp.asarray(ramp_weights(self.n_segments, n), full.dtype) @ full
+        else:
+            arm = hold(full, n)
         fingers = jnp.broadcast_to(jnp.asarray(self.finger_targets(), arm.dtype), (arm.shape[0], 2))
         return scene.SceneAction(bodies=(jnp.concatenate([arm, fingers], -1), None))
 
     def optimizer(self):
         c = self.config
-        sgd = optax.sgd(c.lr)
+        lr = optax.piecewise_constant_schedule(c.lr, dict(c.lr_steps)) if c.lr_steps else c.lr
+        sgd = optax.sgd(lr)
         return sgd if c.clip_norm is None else optax.chain(optax.clip_by_global_norm(c.clip_norm), sgd)
 
     # -- loss -------------------------------------------------------------------------
@@ -520,6 +541,19 @@ def _loss_terms(task, sc, state0, params, target):
     for i in np.nonzero(tracks)[0]:
         tr = tr + task.track_loss(jax.tree.map(lambda a: a[i], o), target, int(i))
     return {"chamfer": ch, "hold": hold_term, "track": tr}
+
+
+def ramp_weights(n_segments: int, steps_per_segment: int) -> np.ndarray:
+    """(S · n, S) weights of the piecewise-linear action sequence through the segment values.
+
+    Step i (time (i + 1) dt) gets the linear interpolation between the values of
+    the segments whose mid-times ((k n + (n + 1) / 2) dt) bracket it; steps
+    before the first mid-time hold the first value, steps after the last the last.
+    """
+    n, s = int(steps_per_segment), int(n_segments)
+    mid = np.arange(s) * n + 0.5 * (n + 1)
+    t = np.arange(s * n) + 1.0
+    return np.stack([np.interp(t, mid, np.eye(s)[k]) for k in range(s)], -1)
 
 
 def _smooth(u):
@@ -622,4 +656,4 @@ def _keyframes(dtype: str, lift: float, move: float, tilt: float):
 
 
 __all__ = ["PourFranka", "PourFrankaConfig", "bottle_profile", "tank_profile", "sample_liquid", "hand_rotation",
-           "bottle_in_hand", "slip", "solve_ik", "BOTTLE_SCALE"]
+           "bottle_in_hand", "slip", "solve_ik", "ramp_weights", "BOTTLE_SCALE"]
