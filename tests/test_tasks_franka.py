@@ -141,3 +141,20 @@ def test_wrist_only_parameters_and_tank_fraction(tiny):
     pts = np.array([c + [0.0, 0.05, 0.0], c + [pf.TANK_RADIUS - 0.005, 0.1, 0.0],  # inside
                     c + [pf.TANK_RADIUS + 0.005, 0.05, 0.0], c + [0.0, pf.TANK_HEIGHT + 0.01, 0.0]])  # beside, above
     assert tiny.fraction_in_tank(pts) == 0.5
+
+
+def test_ramp_weights_interpolate_between_segment_mid_times():
+    """``ramp_weights`` (the small scale's piecewise-linear servo targets): each row sums to 1, the
+    sequence passes through each segment's value at its mid-time, holds the first and the last
+    value outside the mid-times and is linear in between."""
+    n, s = 4, 3
+    w = pf.ramp_weights(s, n)
+    assert w.shape == (s * n, s)
+    np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-15)
+    vals = np.array([1.0, 3.0, -1.0])
+    seq = w @ vals
+    # step i has time (i + 1) dt; segment k's mid-time is (k n + (n + 1) / 2) dt, between steps 2 and 3 of it
+    np.testing.assert_allclose(seq[:2], 1.0)
+    np.testing.assert_allclose(seq[-2:], -1.0)
+    np.testing.assert_allclose(seq[2:6], [1.25, 1.75, 2.25, 2.75])
+    np.testing.assert_allclose(seq[6:10], [2.5, 1.5, 0.5, -0.5])
