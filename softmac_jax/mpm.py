@@ -1413,11 +1413,15 @@ def make_model(
     dx = float(dx)
     if not dx > 0:
         raise ValueError(f"dx: must be > 0, got {dx}")
-    if not dt > 0:
-        raise ValueError(f"dt: must be > 0, got {dt}")
+    if not (math.isfinite(float(dt)) and dt > 0):
+        raise ValueError(f"dt: must be finite and > 0, got {dt}")
+    if not math.isfinite(dx):
+        raise ValueError(f"dx: must be finite, got {dx}")
     if on_cfl not in ("error", "warn"):
         raise ValueError(f"on_cfl: 'error' or 'warn', got {on_cfl!r}")
     origin = tuple(float(o) for o in np.broadcast_to(np.asarray(domain_lo, float), (dim,)))
+    if not np.all(np.isfinite(origin)):
+        raise ValueError(f"domain_lo: must be finite, got {list(origin)}")
     dtype = dtype or jnp.zeros(()).dtype
 
     x = np.asarray(particle_x, float)
@@ -1431,6 +1435,8 @@ def make_model(
     vol = np.broadcast_to(np.asarray(particle_vol, float), (n,)) if np.ndim(particle_vol) == 0 else np.asarray(particle_vol, float)
     if vol.shape != (n,):
         raise ValueError(f"particle_vol: expected shape ({n},), got {vol.shape}")
+    if not np.all(np.isfinite(vol)):
+        raise ValueError("particle_vol: contains NaN or inf")
     if np.any(vol <= 0):
         raise ValueError("particle_vol: volumes must be > 0")
     mat = np.zeros(n, np.int32) if particle_material is None else np.asarray(particle_material)
@@ -1519,6 +1525,8 @@ def make_model(
         v = np.asarray(particle_v, float)
         if v.shape != x.shape:
             raise ValueError(f"particle_v: expected shape {x.shape}, got {v.shape}")
+        if not np.all(np.isfinite(v)):
+            raise ValueError("particle_v: contains NaN or inf")
         vcfl = float(np.max(np.linalg.norm(v, axis=-1))) * dt / dx
         if vcfl > cfl_limit:
             msgs.append(f"dt: particle CFL |v| dt / dx = {vcfl:.3g} exceeds {cfl_limit}")
@@ -1572,15 +1580,23 @@ def make_model(
 
 
 def init_state(model: Model, x, v=None) -> State:
-    """Undeformed state at positions x (n, d) with velocities v (default 0)."""
+    """Undeformed state at positions x (n, d) with velocities v (default 0).
+
+    Raises:
+      ValueError: x or v of the wrong shape, or (when given as concrete arrays,
+        not traced) containing NaN or inf.
+    """
     dtype = model.dt.dtype
     x = jnp.asarray(x, dtype)
-    n, d = x.shape
-    if n != model.n_particles or d != model.dim:
+    if x.ndim != 2 or x.shape != (model.n_particles, model.dim):
         raise ValueError(f"x: expected shape ({model.n_particles}, {model.dim}), got {x.shape}")
+    n, d = x.shape
     v = jnp.zeros_like(x) if v is None else jnp.asarray(v, dtype)
     if v.shape != x.shape:
         raise ValueError(f"v: expected shape {x.shape}, got {v.shape}")
+    for name, a in (("x", x), ("v", v)):
+        if not isinstance(a, jax.core.Tracer) and not np.isfinite(np.asarray(a)).all():  # host check, no compile
+            raise ValueError(f"{name}: contains NaN or inf")
     eye = jnp.broadcast_to(jnp.eye(d, dtype=dtype), (n, d, d))
     return State(x=x, v=v, F=eye, C=jnp.zeros((n, d, d), dtype))
 
