@@ -128,13 +128,55 @@ class ClothCollider:
 
     def _particle_query(self, cstate, x, face, z, particle_v, index):
         z = z if self.traced else jnp.zeros_like(z)
-        cq = tracing.query_faces(self.trace_model, cstate.x, cstate.v, x, face, z)
-        normal = cq.normal
-        if self.sticky:
-            vn = sum_last((particle_v.astype(x.dtype) - cq.velocity) * normal)
-            normal = jnp.where((jax.lax.stop_gradient(vn) > 0)[:, None], -normal, normal)
-        extra = (cq.face, cq.weights) if index is None else (cq.face, cq.weights, index)
-        return ContactQuery(x=x, distance=cq.distance, normal=normal, velocity=cq.velocity, extra=extra)
+        sel = self._near_rows(face)
+        if sel is None:
+            cq = tracing.query_faces(self.trace_model, cstate.x, cstate.v, x, face, z)
+            normal = self._orient(cq, particle_v, x)
+            distance, velocity, face_q, weights = cq.distance, cq.velocity, cq.face, cq.weights
+        else:  # only the rows that have a face (at most the band's capacity), scattered back
+            ii, ok = self._row_index(sel, x.shape[0])
+            cq = tracing.query_faces(self.trace_model, cstate.x, cstate.v, x[ii], jnp.where(ok, face[ii], -1),
+                                     z[ii])
+            normal = self._orient(cq, particle_v[ii], x[ii])
+            distance, normal, velocity, face_q, weights = self._expand(
+                sel, x.shape[0], x.dtype, cq.distance, normal, cq.velocity, cq.face, cq.weights)
+        extra = (face_q, weights) if index is None else (face_q, weights, index)
+        return ContactQuery(x=x, distance=distance, normal=normal, velocity=velocity, extra=extra)
+
+    def _orient(self, cq, particle_v, x):
+        """The query's normal; sticky: turned against the particle's relative velocity."""
+        if not self.sticky:
+            return cq.normal
+        vn = sum_last((particle_v.astype(x.dtype) - cq.velocity) * cq.normal)
+        return jnp.where((jax.lax.stop_gradient(vn) > 0)[:, None], -cq.normal, cq.normal)
+
+    def _near_rows(self, face):
+        """(cap,) int32 rows of ``face`` (m,) that have a face (>= 0), padded with m, or
+        None when m is no larger than the tracing band (nothing to save).
+
+        Only particles in the tracing band carry a face, at most ``band_capacity`` of
+        them, so a query over m distinct particles has at most that many such rows.
+        """
+        m, cap = face.shape[0], self.trace_model.band_capacity
+        if m <= cap:
+            return None
+        return tracing.compact_indices(jax.lax.stop_gradient(face) >= 0, cap)
+
+    @staticmethod
+    def _row_index(sel, m):
+        return jnp.minimum(sel, m - 1), sel < m
+
+    def _expand(self, sel, m, dtype, distance, normal, velocity, face, weights):
+        """Rows ``sel`` -> all m rows (the others: no face)."""
+        tgt = jnp.where(sel < m, sel, m)
+
+        def put(fill, v):
+            return fill.at[tgt].set(v, mode="drop", unique_indices=True)
+
+        r = jnp.asarray(self.trace_model.search_radius, dtype)
+        z3 = jnp.zeros((m, 3), dtype)
+        return (put(jnp.full((m,), r, dtype), distance), put(z3, normal), put(z3, velocity),
+                put(jnp.full((m,), -1, jnp.int32), face), put(z3, weights))
 
     def contact_query(self, cstate: ClothContactState, x: jax.Array) -> ContactQuery:
         """Signed distance, normal, contact-point velocity at x (all particles or grid nodes)."""
@@ -148,8 +190,8 @@ class ClothCollider:
                             extra=(cq.face, cq.weights))
 
     def contact_query_particles(self, cstate: ClothContactState, x: jax.Array, index: jax.Array) -> ContactQuery:
-        """The query at particles x (m, 3) whose global indices are ``index`` (m,) int32
-        (a band buffer's subset or one shard's particles; the contact protocol's
+        """The query at particles x (m, 3) whose global indices are ``index`` (m,) int32,
+        distinct (a band buffer's subset or one shard's particles; the contact protocol's
         optional particle query, so FORECAST's band buffer works)."""
         tm = self.trace_model
         ts = cstate.trace
@@ -163,10 +205,19 @@ class ClothCollider:
         """The query at advected points x* (n, 3) of ``query``'s particles (same faces)."""
         tm = self.trace_model
         face = query.extra[0]
-        if self.traced and len(query.extra) == 3:
-            cq = tracing.query_forecast_rows(tm, cstate.trace, cstate.x, cstate.v, query.x, x_star, query.extra[2])
-        elif self.traced and self._mode(x_star.shape[0]) == "particles":
-            cq = tracing.query_forecast(tm, cstate.trace, cstate.x, cstate.v, query.x, x_star)
+        m = x_star.shape[0]
+        if self.traced and (len(query.extra) == 3 or self._mode(m) == "particles"):
+            index = query.extra[2] if len(query.extra) == 3 else jnp.arange(m, dtype=jnp.int32)
+            sel = self._near_rows(face)
+            if sel is not None:  # only the rows that have a face, scattered back
+                ii, ok = self._row_index(sel, m)
+                cq = tracing.query_forecast_rows(tm, cstate.trace, cstate.x, cstate.v, query.x[ii], x_star[ii],
+                                                 jnp.where(ok, index[ii], tm.n_particles))
+                distance, normal, velocity, face_q, weights = self._expand(
+                    sel, m, x_star.dtype, cq.distance, cq.normal, cq.velocity, cq.face, cq.weights)
+                return ContactQuery(x=x_star, distance=distance, normal=normal, velocity=velocity,
+                                    extra=(face_q, weights) + query.extra[2:])
+            cq = tracing.query_forecast_rows(tm, cstate.trace, cstate.x, cstate.v, query.x, x_star, index)
         else:
             cq = tracing.query_faces(tm, cstate.x, cstate.v, x_star, face, jnp.zeros(face.shape, jnp.int8))
         return ContactQuery(x=x_star, distance=cq.distance, normal=cq.normal, velocity=cq.velocity,

@@ -741,6 +741,12 @@ def _compact(mask, size):
     return idx, jnp.sum(mask.astype(jnp.int32))
 
 
+def compact_indices(mask, size: int):
+    """(size,) int32 indices of the True entries of mask (n,) in order, padded with n
+    (entries past ``size`` are dropped); no gradient (discrete)."""
+    return _compact(jax.lax.stop_gradient(mask), size)[0]
+
+
 def _nearest(model, bins, origin, tri, p):
     """Nearest binned face of points p (m, 3): (face (m,) or -1, squared distance)."""
     cand = bins[_cell_key(model, origin, p)]  # (m, C)

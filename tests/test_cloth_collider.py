@@ -219,3 +219,35 @@ def test_untraced_query_is_unsigned_and_create_validates():
         cc.create(tm, model, d_hat=R_SEARCH)
     with pytest.raises(ValueError, match="neither"):
         col.contact_query(cs, x[:7])
+
+
+# Two programs compared with each other (not with an oracle): LLVM -O0 builds them faster.
+FAST = dict(compiler_options={"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True})
+
+
+def test_query_on_the_band_rows_equals_the_full_query():
+    """With a tracing band smaller than the particle count, the collider evaluates its
+    queries (and the forecast query) on the rows that have a face only and scatters them
+    back: the FORECAST contact step, the vertex forces and their gradients w.r.t. the
+    particle and vertex velocities equal the all-rows evaluation."""
+    model, tm, x, v, cx, cv = _scene()
+    n = len(x)
+    in_band = int(jnp.sum(cc.init_state(_collider("forecast", tm, model), cx, cv, x, v).trace.band < n))
+    assert 10 < in_band < n - 10
+    tm_b = tm.replace(band_capacity=in_band + 2)
+    cols = [_collider("forecast", t, model) for t in (tm, tm_b)]
+    cfg = _config("forecast")
+    rng = np.random.default_rng(5)
+    wv, wf = (jnp.asarray(rng.normal(size=s)) for s in (x.shape, cx.shape))
+
+    def loss(col, v, cv):
+        s = mpm.init_state(model, x, v)
+        s1, (f,) = contact.step(model, s, (col,), (cc.init_state(col, cx, cv, x, v),), cfg)
+        return jnp.sum(s1.v * wv) + jnp.sum(f * wf), (s1.v, f)
+
+    outs = [jax.jit(jax.value_and_grad(functools.partial(loss, c), argnums=(0, 1), has_aux=True), **FAST)(v, cv)
+            for c in cols]
+    (_, (_, f_full)), _ = outs[0]
+    assert float(jnp.abs(f_full).max()) > 1e-3  # there is contact
+    for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1])):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-12, atol=1e-13)
