@@ -156,3 +156,28 @@ def test_run_keeps_the_lowest_loss_iterate(tmp_path, monkeypatch):
     _, _, p0, p_best, _ = runner.load_run(out, best=True)
     np.testing.assert_array_equal(jax.tree.leaves(p_best)[0], after[1]["p000"])
     assert not np.array_equal(jax.tree.leaves(p_best)[0], jax.tree.leaves(p0)[0])
+
+
+def test_render_warns_about_unconverged_cloth_solves():
+    """The render's rollouts report a cloth solve that ended above tolerance (no silent divergence)."""
+    import types
+    import warnings
+
+    import jax.numpy as jnp
+
+    from softmac_jax import cloth, mesh
+    from softmac_jax.tasks import runner
+
+    cm = cloth.make_model(mesh.grid(3, 3, size=(0.1, 0.1), plane="xz"), k_stretch=10.0, k_bend=1e-3, density=0.2,
+                          dt=1e-3)
+    good = cloth.init_state(cm)
+    state = types.SimpleNamespace(cloths=(good, good.replace(n_unconverged=jnp.asarray(3, good.n_unconverged.dtype))))
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        runner._check_cloth_solves(state, "run (initial trajectory)")
+    assert len(w) == 1 and issubclass(w[0].category, RuntimeWarning)
+    assert "cloth 1" in str(w[0].message) and "3 implicit solve" in str(w[0].message)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        runner._check_cloth_solves(types.SimpleNamespace(cloths=(good,)), "run")  # converged: silent
+        runner._check_cloth_solves(types.SimpleNamespace(cloths=()), "run")  # no cloth: silent

@@ -517,6 +517,9 @@ def cutaway_faces(vertices, faces, origin, axis, camera) -> np.ndarray:
 def render(run_dir, *, n_frames: int = 48, size: int = 200, fps: float = 12.0, best: bool = False) -> pathlib.Path:
     """Write ``RUN_DIR/render.gif``: initial | optimised trajectory (| target), side by side.
 
+    An implicit cloth solve that did not converge in either trajectory is reported as a
+    ``RuntimeWarning`` (``cloth.check_converged``).
+
     ``best=True``: the optimised panel is the lowest-loss iterate (``best.npz``,
     labelled with its iteration), and the files are ``render_best.gif`` and
     ``render_best_last.png``.
@@ -538,7 +541,10 @@ def render(run_dir, *, n_frames: int = 48, size: int = 200, fps: float = 12.0, b
     task, meta, p0, p1, target = load_run(run_dir, best=best)
     panel = f"best (it. {_read_best(run_dir)[0]})" if best else "optimised"
     every = _frame_every(task.n_steps, n_frames)
-    obs = [jax.tree.map(np.asarray, task.simulate(task.actions(task.scene, p), every)[1]) for p in (p0, p1)]
+    runs = [task.simulate(task.actions(task.scene, p), every) for p in (p0, p1)]
+    for (final, _), which in zip(runs, ("initial", panel)):
+        _check_cloth_solves(final, f"{run_dir} ({which} trajectory)")
+    obs = [jax.tree.map(np.asarray, o) for _, o in runs]
     drawing = Drawing(task, obs, size=size)
     static_target = drawing.draw_target(target)
     if static_target is not None:
@@ -555,6 +561,19 @@ def render(run_dir, *, n_frames: int = 48, size: int = 200, fps: float = 12.0, b
     gif = rd.write_gif(np.stack(frames), run_dir / f"{stem}.gif", fps=fps)
     rd.save_png(frames[-1], run_dir / f"{stem}_last.png")
     return gif
+
+
+def _check_cloth_solves(state, what: str) -> None:
+    """Warn (RuntimeWarning) if an implicit cloth solve of a rollout did not converge."""
+    from softmac_jax import cloth
+
+    for k, cs in enumerate(getattr(state, "cloths", ()) or ()):
+        try:
+            cloth.check_converged(cs)
+        except cloth.ClothNotConvergedError as e:
+            import warnings
+
+            warnings.warn(f"{what}, cloth {k}: {e}", RuntimeWarning, stacklevel=3)
 
 
 def _material_name(kind) -> str:
