@@ -176,8 +176,8 @@ class ContactConfig:
                 raise ValueError(f"kind: unknown contact model {kind!r}; use grid, particle or forecast") from None
         if solver not in ("descent", "cg"):
             raise ValueError(f"solver: 'descent' or 'cg', got {solver!r}")
-        if iterations < 1:
-            raise ValueError(f"iterations: must be >= 1, got {iterations}")
+        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
+            raise ValueError(f"iterations: must be an int >= 1, got {iterations!r}")
         if alpha is None:
             alpha = DEFAULT_ALPHA if normalize else DEFAULT_ALPHA_PLAIN
         if not (np.isfinite(alpha) and alpha > 0):
@@ -805,6 +805,16 @@ def _step_local(model, state, action, f_ext, colliders, cstates, config, *, shar
     return mpm.g2p(model, state, st, v, F_new), (tuple(reactions), aux)
 
 
+def _check_dims(model: mpm.Model, i: int, col, cs) -> None:
+    """Trace-time check that a rigid collider and its state have the scene's dimension."""
+    dim = getattr(col.shape, "dim", model.dim) if isinstance(col, sdf.Collider) else model.dim
+    if dim != model.dim:
+        raise ValueError(f"colliders[{i}]: a {dim}D collider in a {model.dim}D scene")
+    if isinstance(cs, sdf.ColliderState) and cs.position.shape[-1:] != (model.dim,):
+        raise ValueError(f"cstates[{i}].position: expected shape ({model.dim},) for a {model.dim}D scene, "
+                         f"got {cs.position.shape}")
+
+
 def step_with_info(
     model: mpm.Model,
     state: mpm.State,
@@ -841,8 +851,9 @@ def step_with_info(
     mpm.check_controls(model, action, f_ext)
     if not colliders:
         return mpm.step(model, state, action, f_ext), (), {}
-    for col in colliders:
+    for i, (col, cs) in enumerate(zip(colliders, cstates)):
         collider_interface(col)
+        _check_dims(model, i, col, cs)
     config = config or ContactConfig.create()
     new_state, (reactions, aux) = mpm.map_particle_shards(
         model, _step_local, state, action, f_ext, colliders, cstates, config, particle_args=(1,))
