@@ -119,6 +119,12 @@ Deviations (none of this is in the reference code, which lacks the task):
   steps (norm ≤ ``lr`` × ``clip_norm`` = 2 rad) give the wrist most of the
   target's turn; at the full rate the later steps overshoot, the loss
   oscillates and where the run ends depends on round-off.
+* Small scale: the Chamfer term's gradient is not used (``chamfer_grad``; its
+  value counts in the loss): after one step its gradient can be orders of
+  magnitude larger than the other terms' (the liquid's rough, chaotic part), and
+  through the global-norm clip it then sets the step's direction alone.  The
+  descent follows the tracking and hold terms; the Chamfer loss is what it is
+  judged by.
 * Precision: float64 (as ``pour``; the liquid's gradients).
 """
 
@@ -254,6 +260,8 @@ class PourFrankaConfig(TaskConfig):
                       that update on (``optax.piecewise_constant_schedule``; () constant).
       ramp:           servo targets interpolated linearly between the segments' mid-times
                       (held before the first and after the last) instead of held per segment.
+      chamfer_grad:   False: the Chamfer term counts in the loss's value but not in its
+                      gradient (``lax.stop_gradient``; the hold and tracking terms keep theirs).
     """
 
     dx: float = 1 / 64
@@ -281,6 +289,7 @@ class PourFrankaConfig(TaskConfig):
     w_axis: float = 0.0
     lr_steps: tuple = ()
     ramp: bool = False
+    chamfer_grad: bool = True
 
 
 class PourFranka(Task):
@@ -296,7 +305,7 @@ class PourFranka(Task):
                                   loss_start=1000, loss_stride=20, checkpoint=100, lr=0.01, clip_norm=200.0,
                                   pose_times=(0.03, 0.15, 0.4), init_tilt=1.5, band_capacity=0.0, iters=7,
                                   dtype="float64", free_joints=(6,), track_frames=tuple(range(100, 1201, 100)),
-                                  w_track=50.0, w_axis=50.0, ramp=True, lr_steps=((2, 0.25),)),
+                                  w_track=50.0, w_axis=50.0, ramp=True, lr_steps=((2, 0.25),), chamfer_grad=False),
         "tiny": PourFrankaConfig(dx=1 / 16, n_particles=64, n_steps=8, steps_per_segment=2, loss_start=4,
                                  loss_stride=2, checkpoint="none", lr=0.2, clip_norm=1.0, points_per_geom=60,
                                  pose_times=(0.001, 0.004, 0.008), lift=0.01, tilt=0.2, band_capacity=0.0,
@@ -455,7 +464,10 @@ class PourFranka(Task):
 
     def frame_loss(self, obs, target):
         d = obs["rel"] - target["rel0"]
-        return losses.chamfer(obs["x"], target["x"]) + self.config.w_hold * jnp.sum(d * d)
+        ch = losses.chamfer(obs["x"], target["x"])
+        if not self.config.chamfer_grad:
+            ch = jax.lax.stop_gradient(ch)
+        return ch + self.config.w_hold * jnp.sum(d * d)
 
     def track_loss(self, obs, target, k):
         """Pose-tracking term after coupled step k + 1: ``w_track |c − c*_k|² + w_axis |a − a*_k|²``.
