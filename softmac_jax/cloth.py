@@ -411,8 +411,9 @@ def make_model(
 
     Raises:
       ValueError: bad mesh (see :func:`softmac_jax.mesh.validate_mesh`), non-positive
-        stiffness/density/dt, negative damping, indices out of range, or a vertex both
-        attached and fixed.
+        stiffness/density/dt, negative damping, indices out of range, a vertex both
+        attached and fixed, a non-finite ground height, or solver tolerances that are
+        negative or not finite.
     """
     topo = mesh_lib.build_topology(mesh)
     n = mesh.n_vertices
@@ -438,6 +439,14 @@ def make_model(
                          f"got {solver.project_psd!r}")
     if solver.n_line_search < 0:
         raise ValueError(f"solver.n_line_search: must be >= 0, got {solver.n_line_search}")
+    if solver.n_cg_adjoint < 1:
+        raise ValueError(f"solver.n_cg_adjoint: must be >= 1, got {solver.n_cg_adjoint}")
+    for name in ("tol", "cg_rtol", "adjoint_rtol"):
+        val = getattr(solver, name)
+        if not (np.isfinite(val) and val >= 0):
+            raise ValueError(f"solver.{name}: must be finite and >= 0, got {val!r}")
+    if ground_height is not None and not np.isfinite(ground_height):
+        raise ValueError(f"ground_height: must be finite (or None for no ground), got {ground_height!r}")
     gn = np.asarray(ground_normal, np.float64)
     if gn.shape != (3,) or not np.linalg.norm(gn) > 0:
         raise ValueError(f"ground_normal: expected a non-zero (3,) vector, got {ground_normal!r}")
