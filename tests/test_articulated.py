@@ -320,6 +320,32 @@ def test_trajectory_vs_mj_step(name):
     assert np.max(np.abs(ours - ref) / scale) <= TRAJ_TOL
 
 
+@pytest.mark.parametrize("seed", [1, 2])
+def test_random_tree_trajectory_vs_mj_step(seed):
+    """Random trees (hinge/slide chain, a ball-rooted branched tree, a free-floating tree,
+    every actuator kind) of other seeds than the probes' over 500 ``mj_step`` steps with
+    random controls and link wrenches: the ball and free joints' quaternions included."""
+    m = _mj(random_tree_xml(seed))
+    model = mjcf.from_mjmodel(m, dtype=jnp.float64, limits=False)
+    rng = np.random.default_rng(10 + seed)
+    steps = 500
+    qd0 = rng.normal(size=m.nv) * 0.5
+    ctrl = rng.normal(size=m.nu) * 0.3 + 0.1 * np.sin(np.arange(steps)[:, None] * 0.02 + np.arange(m.nu))
+    wrench = rng.normal(size=(steps, m.nbody - 1, 6)) * 0.01
+    d = mujoco.MjData(m)
+    d.qvel[:] = qd0
+    ref = np.zeros((steps, m.nq + m.nv))
+    for t in range(steps):
+        d.ctrl[:], d.xfrc_applied[1:] = ctrl[t], wrench[t]
+        mujoco.mj_step(m, d)
+        ref[t] = np.concatenate([d.qpos, d.qvel])
+    _, traj = _rollout(model, art.init_state(model, qd=qd0), ctrl, wrench)
+    ours = np.concatenate([traj.q, traj.qd], axis=1)
+    assert np.any(m.jnt_type == mujoco.mjtJoint.mjJNT_BALL) and np.any(m.jnt_type == mujoco.mjtJoint.mjJNT_FREE)
+    scale = np.maximum(np.abs(ref).max(axis=0), 1e-12)
+    assert np.max(np.abs(ours - ref) / scale) <= TRAJ_TOL
+
+
 # ----------------------------------------------------------------------------
 # 5: gradients vs central finite differences (float64)
 # ----------------------------------------------------------------------------
@@ -494,6 +520,40 @@ def test_door_rests_in_soft_stop(integrator):
     width = float(model.params.jnt_limit_width[0])
     np.testing.assert_allclose(float(final.q[0]), 0.3 + torque / k + 0.5 * width, rtol=1e-3)
     assert abs(float(final.qd[0])) < 1e-3
+
+
+def _damped_spring_slide(integrator):
+    """One slide joint (m = 0.5 kg, armature 0.1 kg, damping 3 N s/m, spring 40 N/m),
+    a motor, no gravity: every term of the step is a scalar."""
+    body = ab.BodySpec(name="cart", mass=0.5, inertia=(1e-3, 1e-3, 1e-3),
+                       joints=[ab.JointSpec("slide", axis=(1, 0, 0), damping=3.0, armature=0.1, stiffness=40.0,
+                                            name="x")])
+    return ab.build_model([body], [ab.motor("x")], gravity=(0, 0, 0), dt=0.01, integrator=integrator,
+                          dtype=jnp.float64)
+
+
+@pytest.mark.parametrize("integrator", ["explicit", "euler"])
+def test_scalar_integrators_match_their_recurrences(integrator):
+    """``"explicit"``: M q'' = f; ``"euler"``: (M + dt D) q'' = f (MuJoCo's implicit
+    damping), then q' += dt q'', q += dt q', on a 1-DoF damped spring driven by a
+    motor: 100 steps against the numpy recurrence (round-off only), and the two
+    integrators differ (by 2.9 % of the largest |q| here)."""
+    m, d, k, dt, n = 0.6, 3.0, 40.0, 0.01, 100
+    u = 2.0 * np.sin(0.3 * np.arange(n))
+    ref = {}
+    for name in ("explicit", "euler"):
+        q, qd, qs = 0.05, -0.2, []
+        for t in range(n):
+            f = u[t] - d * qd - k * q
+            qd = qd + dt * f / (m + (dt * d if name == "euler" else 0.0))
+            q = q + dt * qd
+            qs.append(q)
+        ref[name] = np.array(qs)
+    model = _damped_spring_slide(integrator)
+    _, traj = _rollout(model, art.init_state(model, q=[0.05], qd=[-0.2]), u[:, None], None)
+    np.testing.assert_allclose(np.asarray(traj.q[:, 0]), ref[integrator], rtol=0, atol=1e-13)
+    other = ref["euler" if integrator == "explicit" else "explicit"]
+    assert np.max(np.abs(other - ref[integrator])) > 0.01 * np.max(np.abs(ref[integrator]))
 
 
 def test_gradient_through_active_limit():
