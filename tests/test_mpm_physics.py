@@ -181,7 +181,11 @@ def test_sand_collapse_stable(sand):
     assert np.all(sand["x_final"][:, 1] > -sand["dx"])
 
 
-def test_sand_collapse_runout(sand):
+def test_sand_collapse_runout_regression_pin(sand):
+    """A regression pin, not a validation: the run-out is not grid-converged (it grows
+    1.26 a -> 2.23 a from 8 to 48 cells per column length, see SAND_RUNOUT_BAND's
+    comment), so lying in the published band at this resolution says the flow did not
+    change, not that it is right."""
     a = sand["aspect"]
     lo, hi = SAND_RUNOUT_BAND
     assert lo * a <= sand["runout"] <= hi * a, (sand["runout"], lo * a, hi * a)
