@@ -99,7 +99,7 @@ def test_spread_weights_equal_interpolation_weights():
     assert int(valid.sum()) > 10
     np.testing.assert_allclose(float(jnp.sum(F * cv)), float(jnp.sum(jnp.where(valid[:, None], f * q.velocity, 0))),
                                rtol=1e-13)
-    np.testing.assert_allclose(np.asarray(F.sum(0)), np.asarray(jnp.where(valid[:, None], f, 0).sum(0)), atol=1e-13)
+    np.testing.assert_allclose(np.asarray(F.sum(0)), np.asarray(jnp.where(valid[:, None], f, 0).sum(0)), rtol=0, atol=1e-13)
 
 
 @pytest.mark.parametrize("kind", ["particle", "forecast"])

@@ -239,7 +239,7 @@ def test_pour_target_holds_the_glass_trajectory(tiny):
     assert task.name == "pour"
     t = task.n_steps
     assert target["com"].shape == (t, 3) and target["axis"].shape == (t, 3)
-    np.testing.assert_allclose(np.linalg.norm(np.asarray(target["axis"]), axis=-1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(target["axis"]), axis=-1), 1.0, rtol=0, atol=1e-12)
     # the tiny target trajectory barely starts within 8 steps of 2 ms: the glass is still near its start
     from softmac_jax.tasks import pour
 

@@ -107,8 +107,8 @@ def _check_against_reference(tris, pts, check_weights=True):
         if check_weights:
             np.testing.assert_allclose(w[i], w_ref, atol=GEOM_TOL, rtol=0)
     assert np.all(w >= 0)
-    np.testing.assert_allclose(w.sum(-1), 1.0, atol=GEOM_TOL)
-    np.testing.assert_allclose(np.einsum("nk,nki->ni", w, tris), q, atol=GEOM_TOL)
+    np.testing.assert_allclose(w.sum(-1), 1.0, rtol=0, atol=GEOM_TOL)
+    np.testing.assert_allclose(np.einsum("nk,nki->ni", w, tris), q, rtol=0, atol=GEOM_TOL)
     return region
 
 
@@ -620,10 +620,10 @@ def test_query_distance_normal_velocity(collider_case):
         vid = tm.faces.array[faces[i]]
         d_ref, q_ref, w_ref = ref_closest(x0[i], *v[vid])
         assert abs(float(cq.distance[i]) - d_ref) <= GEOM_TOL  # z = 0: d > 0
-        np.testing.assert_allclose(cq.point[i], q_ref, atol=GEOM_TOL)
-        np.testing.assert_allclose(w[i], w_ref, atol=GEOM_TOL)
-        np.testing.assert_allclose(cq.normal[i], (x0[i] - q_ref) / d_ref, atol=1e-10)
-        np.testing.assert_allclose(cq.velocity[i], w_ref @ vel[vid], atol=GEOM_TOL)
+        np.testing.assert_allclose(cq.point[i], q_ref, rtol=0, atol=GEOM_TOL)
+        np.testing.assert_allclose(w[i], w_ref, rtol=0, atol=GEOM_TOL)
+        np.testing.assert_allclose(cq.normal[i], (x0[i] - q_ref) / d_ref, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(cq.velocity[i], w_ref @ vel[vid], rtol=0, atol=GEOM_TOL)
         regions.add(int(np.sum(w_ref > 0)))
     assert regions == {1, 2, 3}  # vertex, edge and face regions all present
     # no face within reach: distance = search radius, and nothing else
@@ -669,10 +669,10 @@ def test_spread_balances_force_and_torque_with_the_interpolation_weights(collide
         vid = tm.faces.array[int(cq.face[i])]
         expect = np.zeros_like(fi)
         np.add.at(expect, vid, w[i][:, None] * np.asarray(force[i]))
-        np.testing.assert_allclose(fi, expect, atol=1e-15)
+        np.testing.assert_allclose(fi, expect, rtol=0, atol=1e-15)
     # the reference code's permuted weights (w1, w2, w0) break both identities
     fp = np.asarray(SPREAD(tm, cq.face, jnp.roll(cq.weights, -1, axis=1), force))
-    np.testing.assert_allclose(fp.sum(0), f_in.sum(0), atol=1e-13)  # the force still sums
+    np.testing.assert_allclose(fp.sum(0), f_in.sum(0), rtol=0, atol=1e-13)  # the force still sums
     tq_bad = np.cross(v, fp).sum(0) - np.cross(point, f_in).sum(0)
     assert np.abs(tq_bad).max() > 1e-3
     assert abs(float(np.sum(fp * vel)) - rhs) > 1e-3
@@ -723,4 +723,4 @@ def test_tracing_carries_no_gradient_and_queries_keep_dtype(collider_case):
         assert fld.dtype == jnp.float32
     assert SPREAD(tm, cq.face, cq.weights, jnp.ones_like(cq.point)).dtype == jnp.float32
     cq64 = QUERY(tm, st, X, jnp.asarray(vel), x)
-    np.testing.assert_allclose(cq.distance, cq64.distance, atol=1e-6)
+    np.testing.assert_allclose(cq.distance, cq64.distance, rtol=0, atol=1e-6)
