@@ -80,8 +80,9 @@ configure_cpu()
 #: workers of ``--dist loadfile`` are not left with one long file at the end. Within a file the
 #: order is unchanged; the sort is deterministic, so every worker collects the same order.
 _SLOW_FIRST = ("test_tasks.py", "test_notebooks.py", "test_tasks_cloth.py", "test_tasks_franka.py", "test_scene.py",
-               "test_scene_cloth.py", "test_cloth_collider.py", "test_contact.py", "test_cli.py",
-               "test_cloth.py", "test_mpm.py", "test_articulated.py", "test_rigid_contact.py", "test_oracles.py")
+               "test_scene_cloth.py", "test_float32.py", "test_cloth_collider.py", "test_contact.py", "test_cli.py",
+               "test_cloth.py", "test_mpm.py", "test_articulated.py", "test_rigid_contact.py", "test_oracles.py",
+               "test_contact_3d.py", "test_polar_path.py", "test_mpm_grads.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
