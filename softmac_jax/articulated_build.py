@@ -303,11 +303,16 @@ def build_model(
     Raises:
       ValueError: bad topology, unsupported joint or geom type, non-positive
         mass or inertia of a moving link, actuator on a missing or multi-DoF
-        joint, bad geom sizes or friction, unknown integrator.
+        joint, bad geom sizes or friction, unknown integrator, a non-finite or
+        non-positive dt, a non-finite gravity.
     """
     dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator: expected one of {INTEGRATORS}, got {integrator!r}")
+    if not 0 < float(dt) < np.inf:
+        raise ValueError(f"dt: must be finite and > 0, got {dt}")
+    if not np.all(np.isfinite(np.asarray(gravity, float))):
+        raise ValueError(f"gravity: must be finite, got {gravity}")
     nb = len(bodies)
     if nb == 0:
         raise ValueError("bodies: need at least one link")

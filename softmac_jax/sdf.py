@@ -147,6 +147,8 @@ class ColliderState:
                 f"position must have shape (2,) or (3,), got {position.shape}"
             )
         dim = position.shape[0]
+        if not isinstance(position, jax.core.Tracer) and not np.isfinite(np.asarray(position)).all():
+            raise ValueError(f"position: contains NaN or inf ({np.asarray(position)})")
         nrot, nang = (4, 3) if dim == 3 else (1, 1)
         if not jnp.issubdtype(position.dtype, jnp.floating):
             position = position * 1.0  # integers → JAX's default float
@@ -776,8 +778,8 @@ class Collider:
         named = (("friction", friction), ("d_hat", d_hat), ("softness", softness))
         for name, v in named:
             vals[name] = _scalar(v, name, positive=False)
-            if not isinstance(vals[name], jax.core.Tracer) and float(vals[name]) < 0:
-                raise ValueError(f"{name} must be ≥ 0, got {float(vals[name])}")
+            if not isinstance(vals[name], jax.core.Tracer) and not 0 <= float(vals[name]) < np.inf:
+                raise ValueError(f"{name} must be finite and ≥ 0, got {float(vals[name])}")
         return Collider(shape=shape, **vals)
 
 

@@ -117,3 +117,28 @@ def test_valid_inputs_still_build():
     assert _cloth(ground_height=-1.0, solver=cloth.SolverConfig(tol=0.0, cg_rtol=0.0)).ground
     assert contact.ContactConfig.create("forecast", iterations=np.int64(3)).iterations == 3
     assert mpm.make_model(**_mpm_kwargs(particle_v=np.zeros((N, 2)), domain_lo=(0.0, 0.0))).n_particles == N
+
+
+# --- sdf colliders and the articulated builder (added after the audit's "still accepted" list)
+
+@pytest.mark.parametrize("field,value", [("friction", np.nan), ("softness", np.nan), ("d_hat", np.inf),
+                                         ("friction", -0.1)])
+def test_sdf_collider_rejects_non_finite_or_negative(field, value):
+    kw = dict(friction=0.3, d_hat=5e-3, softness=666.0) | {field: value}
+    with pytest.raises(ValueError, match=field):
+        sdf.Collider.create(sdf.sphere(0.1), **kw)
+
+
+def test_sdf_collider_state_rejects_a_non_finite_position():
+    with pytest.raises(ValueError, match="position"):
+        sdf.ColliderState.create(jnp.array([0.5, np.nan, 0.5]))
+
+
+@pytest.mark.parametrize("kw", [dict(dt=np.nan), dict(dt=0.0), dict(dt=np.inf), dict(gravity=(0.0, np.nan, 0.0))],
+                         ids=["dt-nan", "dt-zero", "dt-inf", "gravity-nan"])
+def test_articulated_build_rejects_bad_dt_and_gravity(kw):
+    from softmac_jax import articulated_build as ab
+
+    body = ab.BodySpec(name="b", mass=1.0, inertia=(0.1, 0.1, 0.1), joints=[ab.JointSpec(type="hinge")])
+    with pytest.raises(ValueError, match=next(iter(kw))):
+        ab.build_model([body], **kw)
