@@ -6,6 +6,7 @@ All scenes are tiny 2D ones in float64 (conftest enables x64).
 import functools
 import math
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -178,7 +179,7 @@ def test_reaction_balances_particle_momentum(kind, n_col):
     cfg = contact.ContactConfig.create(kind, stiffness=5e4)
     s1, w, _ = _step(model, s, cols, css, cfg)
     w = jnp.stack(w)
-    assert w.shape == (n_col, 3)
+    chex.assert_shape(w, (n_col, 3))  # one (force (2,), torque (1,)) reaction per collider in 2D
     dp = mpm.momentum(model, s1) - mpm.momentum(model, s)
     impulse = jnp.sum(w[:, :2], 0) * model.dt
     assert float(jnp.linalg.norm(impulse)) > 1e-4  # there is contact

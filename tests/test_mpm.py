@@ -950,7 +950,9 @@ def test_bad_state_and_action_shapes():
         with pytest.raises(ValueError, match="action: expected shape"):
             jax.eval_shape(mpm.step, model, state, bad)
     out = jax.eval_shape(mpm.step, model, state, jnp.zeros((2, 2)))
-    assert out.x.shape == (N_OK, 2)
+    chex.assert_shape([out.x, out.v], (N_OK, 2))  # the step's contract: State in, State of the same shapes out
+    chex.assert_shape([out.F, out.C], (N_OK, 2, 2))
+    chex.assert_type([out.x, out.v, out.F, out.C], state.x.dtype)
     # an action given to a model without control groups is an error, not silently ignored
     plain = mpm.make_model(**kw)
     with pytest.raises(ValueError, match="action: the model has no control groups"):
@@ -991,9 +993,8 @@ def test_f_ext_equals_the_group_action_it_spreads():
     b = _roll_controls(model, state, None, spread)
     c = _roll_controls(model, state, acts, extra)
     d = _roll_controls(model, state, None, spread + extra)
-    for name in ("x", "v", "F", "C"):
-        np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=F_EXT_ATOL, err_msg=name)
-        np.testing.assert_allclose(getattr(d, name), getattr(c, name), rtol=0, atol=F_EXT_ATOL, err_msg=name)
+    chex.assert_trees_all_close(b, a, rtol=0, atol=F_EXT_ATOL)  # every State field: x, v, F, C
+    chex.assert_trees_all_close(d, c, rtol=0, atol=F_EXT_ATOL)
     assert float(jnp.max(jnp.abs(c.x - a.x))) > 1e-9  # the extra force did something
 
 
@@ -1022,4 +1023,5 @@ def test_f_ext_shapes_are_checked():
     with pytest.raises(ValueError, match="actions"):
         mpm.rollout(model, state, acts, n_steps=N_CK - 1)
     out = jax.eval_shape(lambda s: mpm.rollout(model, s, f_ext=jnp.zeros((3, n, 2)), observe=lambda t: t.x[0]), state)
-    assert out[1].shape == (3, 2)
+    chex.assert_shape(out[1], (3, 2))  # one observation per step
+    chex.assert_trees_all_equal_shapes_and_dtypes(out[0], state)  # the final state has the initial one's structure

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import chex
 import jax
 import jax.numpy as jnp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -159,7 +160,8 @@ def test_actions_and_rollout_inputs_are_checked():
 def test_hold_actions_piecewise_constant():
     seg = scene.SceneAction(mpm=jnp.arange(6.0).reshape(2, 1, 3), wrench=(jnp.ones((2, 1, 6)),))
     full = scene.hold_actions(seg, 3)
-    assert full.mpm.shape == (6, 1, 3) and full.wrench[0].shape == (6, 1, 6)
+    chex.assert_shape(full.mpm, (6, 1, 3))
+    chex.assert_shape(full.wrench[0], (6, 1, 6))
     np.testing.assert_array_equal(full.mpm[:3], jnp.broadcast_to(seg.mpm[0], (3, 1, 3)))
     np.testing.assert_array_equal(full.mpm[3:], jnp.broadcast_to(seg.mpm[1], (3, 1, 3)))
     g = jax.grad(lambda a: jnp.sum(scene.hold_actions(scene.SceneAction(mpm=a), 3).mpm * jnp.arange(6.0)[:, None, None]))(seg.mpm)
