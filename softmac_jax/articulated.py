@@ -100,7 +100,7 @@ import numpy as np
 
 from softmac_jax import sdf
 from softmac_jax.scan import checkpointed_scan
-from softmac_jax.types import pytree_dataclass, static_field
+from softmac_jax.types import check_finite_params, pytree_dataclass, static_field
 
 # MuJoCo's mjtJoint numbering.
 FREE, BALL, SLIDE, HINGE = 0, 1, 2, 3
@@ -1344,7 +1344,8 @@ def get_params(model: ArticulatedModel) -> ArticulatedParams:
 
 
 def apply_params(model: ArticulatedModel, params: ArticulatedParams) -> ArticulatedModel:
-    """``model`` with its parameters replaced by ``params`` (same shapes)."""
+    """``model`` with its parameters replaced by ``params`` (same shapes, finite where concrete)."""
+    check_finite_params(params)
     for f in dataclasses.fields(ArticulatedParams):
         a, b = getattr(model.params, f.name), getattr(params, f.name)
         if jnp.shape(a) != jnp.shape(b):

@@ -99,7 +99,7 @@ import numpy as np
 from softmac_jax import mesh as mesh_lib
 from softmac_jax.math import safe_div, safe_norm
 from softmac_jax.scan import Policy, checkpointed_scan
-from softmac_jax.types import pytree_dataclass, static_field
+from softmac_jax.types import check_finite_params, pytree_dataclass, static_field
 
 
 @dataclasses.dataclass(frozen=True)
@@ -341,11 +341,12 @@ def apply_params(model: ClothModel, params: ClothParams) -> ClothModel:
     """``model`` with its physical parameters replaced by ``params``.
 
     Raises:
-      ValueError: ``params`` is not a ClothParams, or a field's shape differs from the
-        model's (the message names the field).
+      ValueError: ``params`` is not a ClothParams, a field's shape differs from the
+        model's, or a concrete field holds NaN or inf (the message names the field).
     """
     if not isinstance(params, ClothParams):
         raise ValueError(f"params: expected a ClothParams, got {type(params).__name__}")
+    check_finite_params(params)
     new = {}
     for name in _PARAM_FIELDS:
         old, val = getattr(model, name), getattr(params, name)

@@ -109,7 +109,7 @@ import numpy as np
 from softmac_jax import mpm
 from softmac_jax import sdf
 from softmac_jax.math import safe_div, safe_norm, sum_last
-from softmac_jax.types import pytree_dataclass, static_field
+from softmac_jax.types import check_finite_params, pytree_dataclass, static_field
 
 #: Default forecast step of the mass-normalised descent.  The preconditioned
 #: operator diag(m)^-1 W M W^T has eigenvalues in (0, 1] (1 for a residual
@@ -245,6 +245,7 @@ def apply_params(colliders: Sequence[Any], config: Optional[ContactConfig], para
     """
     if not isinstance(params, Params):
         raise TypeError(f"params: expected contact.Params (see contact.get_params), got {type(params).__name__}")
+    check_finite_params(params)
     config = config or ContactConfig.create()
     colliders = tuple(colliders)
     n = len(colliders)

@@ -90,7 +90,7 @@ import numpy as np
 from softmac_jax.math import esum as _esum
 from softmac_jax.math import isotropic_map, polar_rotation, safe_div, safe_norm
 from softmac_jax.scan import Policy, checkpointed_scan
-from softmac_jax.types import pytree_dataclass, static_field
+from softmac_jax.types import check_finite_params, pytree_dataclass, static_field
 
 
 class Material(enum.IntEnum):
@@ -318,7 +318,7 @@ def apply_params(model: Model, params: Params) -> Model:
 
     Raises:
       TypeError if ``params`` is not a :class:`Params`; ValueError naming the
-      field whose shape does not match.
+      field whose shape does not match, or a concrete leaf holding NaN or inf.
     """
     if not isinstance(params, Params):
         raise TypeError(f"params: expected mpm.Params (see mpm.get_params), got {type(params).__name__}")
@@ -332,6 +332,7 @@ def apply_params(model: Model, params: Params) -> Model:
 
     if not isinstance(params.materials, MaterialParams):
         raise TypeError(f"params.materials: expected mpm.MaterialParams, got {type(params.materials).__name__}")
+    check_finite_params(params)
     mats = {f: check(f"materials.{f}", getattr(params.materials, f), getattr(model.materials, f))
             for f in ("E", "nu", "rho", "yield_stress", "friction_angle", "viscosity")}
     return model.replace(

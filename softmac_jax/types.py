@@ -41,3 +41,17 @@ def pytree_dataclass(cls: type[T]) -> type[T]:
     jax.tree_util.register_dataclass(cls)
     cls.replace = _replace  # type: ignore[attr-defined]
     return cls
+
+
+def check_finite_params(params: Any, name: str = "params") -> None:
+    """Raise ValueError naming the first leaf of ``params`` (a pytree) that holds NaN or
+    inf.  Only concrete leaves are checked (host-side); traced ones (inside ``jit`` or
+    ``grad``) pass, so the check costs nothing in a compiled step."""
+    import numpy as np
+
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        if isinstance(leaf, jax.core.Tracer):
+            continue
+        a = np.asarray(leaf)
+        if np.issubdtype(a.dtype, np.inexact) and not np.isfinite(a).all():
+            raise ValueError(f"{name}{jax.tree_util.keystr(path)}: contains NaN or inf")

@@ -142,3 +142,31 @@ def test_articulated_build_rejects_bad_dt_and_gravity(kw):
     body = ab.BodySpec(name="b", mass=1.0, inertia=(0.1, 0.1, 0.1), joints=[ab.JointSpec(type="hinge")])
     with pytest.raises(ValueError, match=next(iter(kw))):
         ab.build_model([body], **kw)
+
+
+def test_apply_params_rejects_concrete_nan_and_inf():
+    """mpm, contact, cloth and articulated ``apply_params`` name a concrete non-finite leaf;
+    inside ``jit`` (traced leaves) nothing is checked."""
+    from softmac_jax import articulated as art
+    from softmac_jax import articulated_build as ab
+
+    model = mpm.make_model(**_mpm_kwargs())
+    p = mpm.get_params(model)
+    with pytest.raises(ValueError, match=r"params\.materials\.E"):
+        mpm.apply_params(model, p.replace(materials=p.materials.replace(E=p.materials.E * np.nan)))
+    with pytest.raises(ValueError, match=r"params\.dt"):
+        mpm.apply_params(model, p.replace(dt=jnp.asarray(np.inf)))
+    jax.eval_shape(lambda q: mpm.apply_params(model, q).dt, p)  # traced: no check, no error
+    cols = (sdf.Collider.create(sdf.sphere(0.1, dim=2), friction=0.3),)
+    cp = contact.get_params(cols, contact.ContactConfig.create())
+    with pytest.raises(ValueError, match=r"params\.alpha"):
+        contact.apply_params(cols, contact.ContactConfig.create(), cp.replace(alpha=jnp.asarray(np.nan)))
+    cm = cloth.make_model(mesh.grid(3, 3, size=(0.1, 0.1), plane="xz"), k_stretch=10.0, k_bend=1e-3, density=0.2,
+                          dt=1e-3)
+    clp = cloth.get_params(cm)
+    with pytest.raises(ValueError, match=r"params\.k_stretch"):
+        cloth.apply_params(cm, clp.replace(k_stretch=clp.k_stretch * np.nan))
+    am = ab.build_model([ab.BodySpec(name="b", mass=1.0, inertia=(0.1, 0.1, 0.1), joints=[ab.JointSpec()])])
+    ap = art.get_params(am)
+    with pytest.raises(ValueError, match=r"params\.dt"):
+        art.apply_params(am, ap.replace(dt=ap.dt * np.inf))
