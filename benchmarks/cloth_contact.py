@@ -33,6 +33,7 @@ cloth_contact_<variant>.gif (not with --quick).
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import sys
 import time
@@ -207,8 +208,11 @@ def run_mobius(kind, n_frames):
 COST_RADIUS = 0.05
 
 
-def run_cost(n_total, n_near, kind, reps):
-    """float32 times [ms] of one MPM substep and its cloth-contact overhead."""
+def run_cost(n_total, n_near, kind, reps, band_capacity=0.0):
+    """float32 times [ms] of one MPM substep and its cloth-contact overhead.
+
+    ``band_capacity``: the contact config's (0: the forecast pass on every particle,
+    the choice under ``vmap``; the default 0.25: on the band particles only)."""
     rng = np.random.default_rng(0)
     disc = mesh.hex_disc(8, 0.125).transformed(1.0, (1.5, 1.0, 1.5))
     rad = 1.0 * np.sqrt(rng.uniform(0, 1, n_total))
@@ -221,7 +225,7 @@ def run_cost(n_total, n_near, kind, reps):
                            particle_vol=(3.0 / 64 / 2) ** 3, particle_shards=1)
     tm = tracing.build(disc, n_total, search_radius=COST_RADIUS, band_capacity=max(n_near * 2, 256))
     col = cloth_collider.create(tm, model, friction=0.5, d_hat=0.025, softness=200.0)
-    cfg = contact.ContactConfig.create(kind, band_capacity=0, stiffness=STIFFNESS)
+    cfg = contact.ContactConfig.create(kind, band_capacity=band_capacity, stiffness=STIFFNESS)
     s = mpm.init_state(model, jnp.asarray(x, jnp.float32))
     cx = jnp.asarray(disc.vertices, jnp.float32)
     cv = jnp.zeros_like(cx).at[:, 1].set(-0.1)
@@ -242,7 +246,8 @@ def run_cost(n_total, n_near, kind, reps):
     t_cpl = timeit(lambda: block(coupled(s, cs)), repeat=reps)
     t_aft = timeit(lambda: block(after(cs, s)), repeat=reps)
     over = t_cpl - t_mpm + t_aft / K
-    return dict(kind=kind, n_particles=n_total, n_near=n_near, mpm_substep_ms=1e3 * t_mpm,
+    return dict(kind=kind, band_capacity=band_capacity, n_particles=n_total, n_near=n_near,
+                loadavg=os.getloadavg()[0], mpm_substep_ms=1e3 * t_mpm,
                 contact_substep_ms=1e3 * t_cpl, after_cloth_ms=1e3 * t_aft,
                 overhead_per_substep_ms=1e3 * over, overhead_ratio=over / t_mpm)
 
@@ -351,8 +356,8 @@ def main():
     if "cost" in parts:
         sizes = [(1000, 1000)] if args.quick else [(10000, 1000), (1000, 1000), (100000, 1000), (10000, 10000)]
         out["cost"] = []
-        for n, m in sizes:
-            out["cost"].append(run_cost(n, m, "forecast", 2 if args.quick else 5))
+        for (n, m), band in itertools.product(sizes, (0.0, 0.25)):
+            out["cost"].append(run_cost(n, m, "forecast", 2 if args.quick else 5, band))
             print(out["cost"][-1], flush=True)
             if not args.quick:
                 write_json("cloth_contact_cost", dict(cost=out["cost"]))
