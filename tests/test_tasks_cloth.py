@@ -10,11 +10,13 @@ tests/test_scene_cloth.py does); ``Task.update`` is the task's own.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from softmac_jax import scene, tasks
@@ -200,3 +202,31 @@ def test_tiny_actions(tiny):
         a = np.asarray(acts.mpm)
         assert a.shape == (task.n_steps, 1, 3)
         np.testing.assert_array_equal(a.reshape((-1, n) + a.shape[1:]), np.repeat(a[::n, None], n, axis=1))
+
+
+def test_towel_small_optimizer_clips_each_component_to_one_before_adam():
+    """The small towel's optimiser is Adam on the gradient clipped element-wise to ±1 (the reference's clip)."""
+    from types import SimpleNamespace
+
+    cfg = tasks.get("towel").configs["small"]
+    assert cfg.clip_value == 1.0
+    opt = tasks.get("towel").optimizer(SimpleNamespace(config=cfg))  # only reads the config
+    rng = np.random.default_rng(4)
+    params = {"xy": jnp.zeros((10, 2)), "z": jnp.full(10, -60.0)}
+    grads = [{"xy": jnp.asarray(rng.normal(0, 3, (10, 2))), "z": jnp.asarray(rng.normal(0, 30, 10))} for _ in range(3)]
+    assert max(float(jnp.abs(g["z"]).max()) for g in grads) > 10  # components far beyond the clip
+    clipped = [jax.tree.map(lambda a: jnp.clip(a, -1.0, 1.0), g) for g in grads]
+    ref_cfg = dataclasses.replace(cfg, clip_value=None)
+    ref = tasks.get("towel").optimizer(SimpleNamespace(config=ref_cfg))
+
+    def run(o, gs):
+        p, st = params, o.init(params)
+        for g in gs:
+            u, st = o.update(g, st, p)
+            p = optax.apply_updates(p, u)
+        return p
+
+    got, want, raw = run(opt, grads), run(ref, clipped), run(ref, grads)
+    for k in params:
+        np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=0, atol=1e-12)
+    assert float(jnp.abs(got["z"] - raw["z"]).max()) > 1e-3  # the clip changes the iterates

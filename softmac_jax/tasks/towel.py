@@ -53,8 +53,10 @@ Deviations from the reference code, and why:
   (the reference's ``towel_target_45.npy`` is not shipped; its ``set_target``
   rotates the towel analytically by 36°, a pose the towel need not reach at
   rest at the final frame).
-* No element-wise gradient clipping (the reference clips to ±1 before Adam)
-  and no clamp of the cloth gradient norm: the coupled gradient is exact.
+* No clamp of the cloth gradient norm (the reference clamps it): the coupled
+  gradient is exact.  The reference's element-wise clip of the gradient to
+  ±1 before Adam is kept at the small scale only (``clip_value``, below); the
+  paper scale runs without it.
 * Correct barycentric weights in the cloth contact (softmac_facts §4.3).
 * Precision: float64 (the reference's cloth runs in float64).
 
@@ -68,10 +70,20 @@ about as far as the target already, leaving the optimisation little to do
 for the rotation).  Its learning rates are half the reference's, 0.4 m/s²
 (a_x, a_y) and 4 m/s² (a_z), and decay along a cosine to 0.1 of that over
 the 20 updates: the final-frame loss's gradient changes by orders of
-magnitude from one iterate to the next (contact made and lost), and with
+magnitude from one iterate to the next (see the clip below), and with
 full-size constant steps the loss rises again after its lowest value and
-its course differs from run to run in round-off (docs/tasks_cloth.md).  The tiny scale uses a 4 × 4
-towel, a few dozen particles, the prongs starting 3 mm from the towel with an
+its course differs from run to run in round-off (docs/tasks_cloth.md).
+Every gradient component is clipped to ±1 before Adam (``clip_value``, the
+reference's clip): the gradient with respect to the first three segments'
+a_z (the push before and at the prongs' impact on the towel) changes sign
+and size by orders of magnitude under parameter changes far below a
+learning-rate step, while the loss itself varies smoothly at the scale of
+a step; unclipped, one such component dominates Adam's moments for many
+updates and carries the other segments with it.  The clip bounds what one
+gradient can add to the moments; it does not make that gradient's sign
+reliable (docs/tasks_cloth.md).
+
+The tiny scale uses a 4 × 4 towel, a few dozen particles, the prongs starting 3 mm from the towel with an
 initial speed toward it.
 """
 
@@ -116,6 +128,9 @@ class TowelConfig(TaskConfig):
       lr_decay:      None: constant learning rates (the reference's); a number α: both decay
                      along a cosine from their value to α × it over ``iters`` updates (the
                      config's; held at α × after).
+      clip_value:    None: no element-wise clipping; a number c: every gradient component is
+                     clipped to [−c, c] before Adam (the reference's, c = 1; ``clip_norm``, the
+                     global-norm clip, comes first when both are set).
       k_stretch, k_bend, cloth_density, cloth_gravity: the towel's.
       friction, d_hat, softness, search_radius: the cloth contact's.
       cloth_tol, cloth_newton, cloth_cg, adjoint_rtol: implicit cloth solver.
@@ -133,6 +148,7 @@ class TowelConfig(TaskConfig):
     target_accel: float = 100.0
     lr_z: float = 8.0
     lr_decay: Optional[float] = None
+    clip_value: Optional[float] = None
     k_stretch: float = 1000.0
     k_bend: float = 0.03
     cloth_density: float = 0.2
@@ -157,7 +173,7 @@ class Towel(Task):
                              checkpoint=10, lr=0.8, lr_z=8.0, iters=40),
         "small": TowelConfig(dtype="float64", crop=True, particle_fraction=0.08, dt=5e-4, substeps=4, n_steps=50,
                              steps_per_segment=5, loss_start=50, loss_stride=1, checkpoint="none",
-                             init_accel=(0.0, 0.0, -60.0), lr=0.4, lr_z=4.0, lr_decay=0.1, iters=20),
+                             init_accel=(0.0, 0.0, -60.0), lr=0.4, lr_z=4.0, lr_decay=0.1, clip_value=1.0, iters=20),
         "tiny": TowelConfig(dtype="float64", n_towel=4, towel_z=0.447, dx=1 / 32, crop=True,
                             particle_fraction=0.008, dt=1e-3, substeps=2, n_steps=4, steps_per_segment=2,
                             loss_start=4, loss_stride=1, checkpoint="none", init_accel=(0.0, 0.0, -100.0),
@@ -228,6 +244,8 @@ class Towel(Task):
             sched = lambda lr: optax.cosine_decay_schedule(lr, int(c.iters), alpha=c.lr_decay)  # noqa: E731
         adam = lambda lr: optax.adam(sched(lr), b1=c.betas[0], b2=c.betas[1])  # noqa: E731
         opt = optax.multi_transform({"xy": adam(c.lr), "z": adam(c.lr_z)}, {"xy": "xy", "z": "z"})
+        if c.clip_value is not None:
+            opt = optax.chain(optax.clip(c.clip_value), opt)
         return opt if c.clip_norm is None else optax.chain(optax.clip_by_global_norm(c.clip_norm), opt)
 
     # -- loss -------------------------------------------------------------------------------
