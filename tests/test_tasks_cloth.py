@@ -38,14 +38,14 @@ def test_assets_meshes():
     assert (m.n_vertices, m.n_faces) == (217, 384)
     rim = assets.hex_disc_rim_points(8)
     assert rim == {"+z": 169, "+x": 181, "-z": 193, "-x": 205}
-    np.testing.assert_allclose(m.vertices[181], (4.0, 2.0, 2.5), atol=1e-12)
-    np.testing.assert_allclose(m.vertices[205], (1.0, 2.0, 2.5), atol=1e-12)
+    np.testing.assert_allclose(m.vertices[181], (4.0, 2.0, 2.5), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(m.vertices[205], (1.0, 2.0, 2.5), rtol=0, atol=1e-12)
     line = assets.hex_disc_centre_line(8)
     assert len(line) == 17 and {0, 1, 4, 7, 13, 19, 28, 37, 49, 76, 109, 148, 169, 193} <= set(line)
-    np.testing.assert_allclose(m.vertices[list(line), 0], 2.5, atol=1e-12)
+    np.testing.assert_allclose(m.vertices[list(line), 0], 2.5, rtol=0, atol=1e-12)
     t = assets.towel_mesh()
     assert (t.n_vertices, t.n_faces) == (144, 242)
-    np.testing.assert_allclose(t.vertices[[0, 11]], [(0.25, 0.72, 0.42), (0.75, 0.72, 0.42)], atol=1e-12)
+    np.testing.assert_allclose(t.vertices[[0, 11]], [(0.25, 0.72, 0.42), (0.75, 0.72, 0.42)], rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="n_rings"):
         assets.hex_disc_rim_points(3)
 
