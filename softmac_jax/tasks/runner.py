@@ -16,7 +16,9 @@
                       loss and its parameter leaves "p…"
       loss.png        the loss curve
       summary.json    initial, final and best loss, the final/initial ratio, wall
-                      time, load
+                      time, load; for scenes with cloth the implicit solves of the
+                      final actions' rollout that ended above tolerance
+                      (``cloth_unconverged_solves``; a RuntimeWarning when any)
 
 The checkpoint is written atomically (a temporary file and a rename) after each
 update, so an interrupted run (Ctrl-C, a kill) leaves a directory that
@@ -297,6 +299,11 @@ def run(task_name: str, scale: str = "small", iters: Optional[int] = None, seed:
         if hist_loss:
             summary["final_over_initial"] = final / hist_loss[0] if hist_loss[0] else None
         summary.update(best_loss=best[1] if best else None, best_iteration=best[0] if best else None)
+        if task.scene.cloths:  # a forward run of the final actions (the target run's program): solver health
+            final_state, _ = task.simulate(task.actions(task.scene, params), every=task.n_steps)
+            summary["cloth_unconverged_solves"] = int(sum(np.sum(np.asarray(c.n_unconverged))
+                                                          for c in final_state.cloths))
+            _check_cloth_solves(final_state, f"{out} (final actions)")
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
 
