@@ -46,7 +46,7 @@ Scene (world y-up, metres):
   speed 2.47 m/s as in ``pour``), mass 0.08 kg.  Slip walls, gravity −9.81.
 
 Actions: the servo targets of the 7 arm joints [rad], piecewise constant over
-segments (``tasks.base.hold``), or at the small scale (``ramp``) piecewise
+segments (``tasks.base.hold``), or with ``ramp`` (off at every scale) piecewise
 linear through the segments' values at their mid-times
 (:func:`ramp_weights`); the two finger targets are fixed (closed by
 ``squeeze`` past contact).  ``params`` (S, len(free_joints)): the targets of
@@ -108,23 +108,17 @@ Deviations (none of this is in the reference code, which lacks the task):
   targets through the arm and the grasp, not through the liquid, and gives the
   descent the target run's turn.  Its weights make
   the tracking part of the gradient the larger.
-* Small scale: the servo targets ramp linearly between the segments' values
-  (``ramp``) instead of jumping at the segment boundaries (the paper holds each
-  segment's value).  The wrist's servo saturates (force range ±12 N·m) after a
-  jump of its target of more than a few hundredths of a radian, and while it is
-  saturated the loss does not depend on that segment's target (its gradient is
-  exactly zero there): held targets leave whole segments on such plateaus.
-* Small scale: SGD's rate drops from ``lr`` to a quarter of it after the second
-  update (``lr_steps``; the paper's SGD has one rate).  The first two clipped
-  steps (norm ≤ ``lr`` × ``clip_norm`` = 2 rad) give the wrist most of the
-  target's turn; at the full rate the later steps overshoot, the loss
-  oscillates and where the run ends depends on round-off.
+* Small scale, the optimiser: SGD's rate drops from ``lr`` to a tenth of it
+  after the first update (``lr_steps``; the paper's SGD has one rate).  The
+  first clipped step (norm ≤ ``lr`` × ``clip_norm`` = 2 rad over the 12
+  targets) gives the wrist most of the target's turn; steps of that size later
+  overshoot, the loss oscillates and where the run ends depends on round-off
+  and on the seed.
 * Small scale: the Chamfer term's gradient is not used (``chamfer_grad``; its
   value counts in the loss): after one step its gradient can be orders of
-  magnitude larger than the other terms' (the liquid's rough, chaotic part), and
-  through the global-norm clip it then sets the step's direction alone.  The
-  descent follows the tracking and hold terms; the Chamfer loss is what it is
-  judged by.
+  magnitude larger than the other terms' (the liquid's rough, chaotic part)
+  and then sets the clipped step's direction.  The descent follows the
+  tracking and hold terms; the Chamfer loss is what it is judged by.
 * Precision: float64 (as ``pour``; the liquid's gradients).
 """
 
@@ -132,6 +126,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -251,7 +246,8 @@ class PourFrankaConfig(TaskConfig):
       tilt:           the trajectory's wrist turn (joint 7) [rad].
       w_hold:         weight of the hold term [1/m²].
       init_tilt:      wrist turn [rad] of the initial actions (0: the grasp pose held).
-      clip_norm:      global-norm clipping of the gradient before SGD.
+      clip_norm:      global-norm clipping of the gradient before SGD (None: off).
+      clip_value:     element-wise clipping of the gradient to ±clip_value before SGD (None: off).
       free_joints:    the arm joints (0-based) whose servo targets are optimised; the
                       others keep their initial targets (all seven by default).
       track_frames:   coupled-step counts after which the pose-tracking term is taken.
@@ -290,6 +286,7 @@ class PourFrankaConfig(TaskConfig):
     lr_steps: tuple = ()
     ramp: bool = False
     chamfer_grad: bool = True
+    clip_value: Optional[float] = None
 
 
 class PourFranka(Task):
@@ -303,9 +300,10 @@ class PourFranka(Task):
                                   checkpoint=50, lr=0.2, clip_norm=1.0, iters=40, dtype="float64"),
         "small": PourFrankaConfig(dx=1 / 48, n_particles=600, n_steps=1200, steps_per_segment=100,
                                   loss_start=1000, loss_stride=20, checkpoint=100, lr=0.01, clip_norm=200.0,
-                                  pose_times=(0.03, 0.15, 0.4), init_tilt=1.5, band_capacity=0.0, iters=7,
-                                  dtype="float64", free_joints=(6,), track_frames=tuple(range(100, 1201, 100)),
-                                  w_track=50.0, w_axis=50.0, ramp=True, lr_steps=((2, 0.25),), chamfer_grad=False),
+                                  lr_steps=((1, 0.1),), pose_times=(0.03, 0.15, 0.4),
+                                  init_tilt=1.5, band_capacity=0.0, iters=8, dtype="float64", free_joints=(6,),
+                                  track_frames=tuple(range(100, 1201, 100)), w_track=50.0, w_axis=50.0, ramp=False,
+                                  chamfer_grad=False),
         "tiny": PourFrankaConfig(dx=1 / 16, n_particles=64, n_steps=8, steps_per_segment=2, loss_start=4,
                                  loss_stride=2, checkpoint="none", lr=0.2, clip_norm=1.0, points_per_geom=60,
                                  pose_times=(0.001, 0.004, 0.008), lift=0.01, tilt=0.2, band_capacity=0.0,
@@ -453,8 +451,9 @@ class PourFranka(Task):
     def optimizer(self):
         c = self.config
         lr = optax.piecewise_constant_schedule(c.lr, dict(c.lr_steps)) if c.lr_steps else c.lr
-        sgd = optax.sgd(lr)
-        return sgd if c.clip_norm is None else optax.chain(optax.clip_by_global_norm(c.clip_norm), sgd)
+        parts = [optax.clip(c.clip_value)] if c.clip_value is not None else []
+        parts += [optax.clip_by_global_norm(c.clip_norm)] if c.clip_norm is not None else []
+        return optax.chain(*parts, optax.sgd(lr)) if parts else optax.sgd(lr)
 
     # -- loss -------------------------------------------------------------------------
 
