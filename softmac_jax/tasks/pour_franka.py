@@ -116,7 +116,7 @@ Deviations (none of this is in the reference code, which lacks the task):
   and on the seed.
 * Small scale: the Chamfer term's gradient is not used (``chamfer_grad``; its
   value counts in the loss): after one step its gradient can be orders of
-  magnitude larger than the other terms' (the liquid's rough, chaotic part)
+  magnitude larger than the other terms' (presumably the liquid's chaotic part)
   and then sets the clipped step's direction.  The descent follows the
   tracking and hold terms; the Chamfer loss is what it is judged by.
 * Precision: float64 (as ``pour``; the liquid's gradients).
