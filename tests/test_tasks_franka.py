@@ -68,7 +68,7 @@ def test_grasp_pads_straddle_the_neck(tiny):
         assert abs(d[0]) < 1e-6 and abs(d[1] - s * (pf.NECK_RADIUS + half)) < 1e-4
         assert abs(d[2]) < 0.004  # the contact line lies within the pad (half-extent 8.25 mm)
     rel = np.asarray(pf.bottle_in_hand(tiny.scene, tiny.state0))
-    np.testing.assert_allclose(rel, [-pf.GRASP_Y, 0.0, pf.GRASP_DEPTH], atol=1e-9)
+    np.testing.assert_allclose(rel, [-pf.GRASP_Y, 0.0, pf.GRASP_DEPTH], rtol=0, atol=1e-9)
 
 
 def test_hold_by_contact_through_a_pour_tilt():
@@ -135,7 +135,7 @@ def test_wrist_only_parameters_and_tank_fraction(tiny):
     assert p.shape == (task.n_segments, 1)
     np.testing.assert_array_equal(np.asarray(task.full_targets(p)), full0)
     moved = np.asarray(task.full_targets(p + 0.3))
-    np.testing.assert_allclose(moved[:, 6], full0[:, 6] + 0.3, atol=1e-15)
+    np.testing.assert_allclose(moved[:, 6], full0[:, 6] + 0.3, rtol=0, atol=1e-15)
     np.testing.assert_array_equal(moved[:, :6], full0[:, :6])
     c = tiny.tank_center()
     pts = np.array([c + [0.0, 0.05, 0.0], c + [pf.TANK_RADIUS - 0.005, 0.1, 0.0],  # inside
@@ -150,7 +150,7 @@ def test_ramp_weights_interpolate_between_segment_mid_times():
     n, s = 4, 3
     w = pf.ramp_weights(s, n)
     assert w.shape == (s * n, s)
-    np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-15)
+    np.testing.assert_allclose(w.sum(1), 1.0, rtol=0, atol=1e-15)
     vals = np.array([1.0, 3.0, -1.0])
     seq = w @ vals
     # step i has time (i + 1) dt; segment k's mid-time is (k n + (n + 1) / 2) dt, between steps 2 and 3 of it
