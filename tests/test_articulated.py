@@ -307,10 +307,16 @@ def test_trajectory_vs_mj_step(name):
     u0 = rng.normal(size=m.nu) * 0.3 + (m.qpos0[: m.nu] if name == "panda" else 0.0)
     ctrl = u0 + 0.1 * np.sin(np.arange(steps)[:, None] * 0.01 + np.arange(m.nu))
     wrench = rng.normal(size=(steps, m.nbody - 1, 6)) * 0.01
+    _assert_trajectory_matches_mj_step(m, model, qd0, ctrl, wrench)
+
+
+def _assert_trajectory_matches_mj_step(m, model, qd0, ctrl, wrench):
+    """Our rollout vs ``mj_step`` from rest pose with velocities qd0, controls ctrl (T, nu) and
+    link wrenches (T, nbody - 1, 6): (q, qd) per step within TRAJ_TOL of each column's scale."""
     d = mujoco.MjData(m)
     d.qvel[:] = qd0
-    ref = np.zeros((steps, m.nq + m.nv))
-    for t in range(steps):
+    ref = np.zeros((len(ctrl), m.nq + m.nv))
+    for t in range(len(ctrl)):
         d.ctrl[:], d.xfrc_applied[1:] = ctrl[t], wrench[t]
         mujoco.mj_step(m, d)
         ref[t] = np.concatenate([d.qpos, d.qvel])
@@ -332,18 +338,8 @@ def test_random_tree_trajectory_vs_mj_step(seed):
     qd0 = rng.normal(size=m.nv) * 0.5
     ctrl = rng.normal(size=m.nu) * 0.3 + 0.1 * np.sin(np.arange(steps)[:, None] * 0.02 + np.arange(m.nu))
     wrench = rng.normal(size=(steps, m.nbody - 1, 6)) * 0.01
-    d = mujoco.MjData(m)
-    d.qvel[:] = qd0
-    ref = np.zeros((steps, m.nq + m.nv))
-    for t in range(steps):
-        d.ctrl[:], d.xfrc_applied[1:] = ctrl[t], wrench[t]
-        mujoco.mj_step(m, d)
-        ref[t] = np.concatenate([d.qpos, d.qvel])
-    _, traj = _rollout(model, art.init_state(model, qd=qd0), ctrl, wrench)
-    ours = np.concatenate([traj.q, traj.qd], axis=1)
     assert np.any(m.jnt_type == mujoco.mjtJoint.mjJNT_BALL) and np.any(m.jnt_type == mujoco.mjtJoint.mjJNT_FREE)
-    scale = np.maximum(np.abs(ref).max(axis=0), 1e-12)
-    assert np.max(np.abs(ours - ref) / scale) <= TRAJ_TOL
+    _assert_trajectory_matches_mj_step(m, model, qd0, ctrl, wrench)
 
 
 # ----------------------------------------------------------------------------
